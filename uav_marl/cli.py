@@ -1,0 +1,77 @@
+"""``uav-marl`` command line: ``baseline`` lives here; ``train``, ``evaluate`` and ``experiment``
+need torch and are delegated to the ``trainers`` package, imported only when asked for."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from uav_marl.baselines import BASELINES, mission_time_lower_bound_s
+from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml, parse_set_option
+from uav_marl.evaluation import format_summary, run_episodes, summarise
+from uav_marl.vector import LAYOUTS
+
+TRAINER_COMMANDS = ("train", "evaluate", "experiment")
+
+
+def env_config_from_args(config_path: str | None, assignments: Sequence[str]) -> EnvConfig:
+    """EnvConfig from an optional YAML file plus ``--set field=value`` overrides, validated."""
+    values = load_yaml(config_path) if config_path else {}
+    values.update(parse_set_option(item) for item in assignments)
+    return from_mapping(EnvConfig, values)
+
+
+def baseline_main(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="uav-marl baseline",
+                                     description="Run a non-learning policy and report mission time.")
+    parser.add_argument("name", choices=sorted(BASELINES))
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--layout", choices=sorted(LAYOUTS), default="hybrid")
+    parser.add_argument("--config", help="YAML file of EnvConfig fields")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one EnvConfig field (repeatable)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
+    config = env_config_from_args(args.config, args.set)
+    summary = summarise(run_episodes(BASELINES[args.name](args.seed), config, args.layout, args.episodes, args.seed))
+    summary["lower_bound_s"] = mission_time_lower_bound_s(config)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(args.name, summary))
+        print(f"lower bound on mean mission time: {summary['lower_bound_s']:.2f} s")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = ("baseline", *TRAINER_COMMANDS)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
+        print("usage: uav-marl {" + ",".join(commands) + "} ...\n\n"
+              "  baseline    run a non-learning policy (greedy, hover, random)\n"
+              "  train       train independent PPO learners (needs torch)\n"
+              "  evaluate    evaluate a trained run or checkpoint against greedy\n"
+              "  experiment  regenerate a figure of the paper", file=sys.stderr)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    try:
+        if argv[0] == "baseline":
+            return baseline_main(argv[1:])
+        try:
+            from trainers import cli as trainer_cli
+        except ImportError as err:
+            print(f"uav-marl {argv[0]} needs the training extra (torch): pip install 'uav-marl[train]' ({err})",
+                  file=sys.stderr)
+            return 2
+        return trainer_cli.main(argv)
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

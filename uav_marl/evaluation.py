@@ -1,0 +1,76 @@
+"""Run a policy for a number of episodes and summarise mission time, success, eta, Q and energy.
+
+Episode i is copy i of a batch seeded with ``seed``, so episode i sees the same user layout and the
+same fading in every slot whatever the policy: comparisons between policies are paired.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from uav_marl.baselines import Policy
+from uav_marl.config import EnvConfig
+from uav_marl.vector import UAVSemComVector
+
+
+def mean_ci95(values: np.ndarray) -> tuple[float, float]:
+    """Half-width of the normal-approximation 95% confidence interval of the mean (0 for n < 2)."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size < 2:
+        return float(values.mean()) if values.size else math.nan, 0.0
+    return float(values.mean()), float(1.96 * values.std(ddof=1) / math.sqrt(values.size))
+
+
+def run_episodes(policy: Policy, config: EnvConfig, layout: str = "hybrid", episodes: int = 100,
+                 seed: int = 0) -> dict[str, np.ndarray]:
+    """One episode per copy; returns per-episode arrays.
+
+    Keys: ``mission_time_s``, ``success``, and the data-weighted mean over users and slots of
+    ``eta``, ``quality`` and ``energy_j`` (what U-hat of eq. (11) counts per user).
+    """
+    sim = UAVSemComVector(episodes, layout, config, autoreset=False)
+    obs, _ = sim.reset(seed=seed)
+    running = np.ones(episodes, dtype=bool)
+    mission_time = np.full(episodes, np.nan)
+    success = np.zeros(episodes, dtype=bool)
+    weighted = {key: np.zeros(episodes) for key in ("eta", "quality", "energy_j")}
+    delivered_total = np.zeros(episodes)
+    while running.any():
+        obs, _, terminated, truncated, info = sim.step(policy(obs, sim))
+        delivered = np.where(running[:, None], info["delivered_bits"], 0.0)
+        delivered_total += delivered.sum(axis=-1)
+        for key in weighted:
+            weighted[key] += np.sum(delivered * info[key], axis=-1)
+        ended = running & (terminated | truncated)
+        mission_time[ended] = info["mission_time_s"][ended]
+        success[ended] = terminated[ended]
+        running &= ~ended
+    out = {"mission_time_s": mission_time, "success": success}
+    for key, total in weighted.items():
+        out[key] = total / np.maximum(delivered_total, 1e-12)
+    return out
+
+
+def summarise(results: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Mean, median and 95% CI of mission time; success rate; mean eta, Q and energy per user."""
+    times = results["mission_time_s"]
+    mean, half = mean_ci95(times)
+    return {
+        "episodes": int(times.size),
+        "mission_time_s": {"mean": mean, "median": float(np.median(times)), "ci95": [mean - half, mean + half]},
+        "success_rate": float(np.mean(results["success"])),
+        "eta": float(np.mean(results["eta"])),
+        "quality": float(np.mean(results["quality"])),
+        "energy_j": float(np.mean(results["energy_j"])),
+    }
+
+
+def format_summary(name: str, summary: dict[str, Any]) -> str:
+    t = summary["mission_time_s"]
+    return (f"{name}: mission time {t['mean']:.2f} s (median {t['median']:.1f}, 95% CI "
+            f"[{t['ci95'][0]:.2f}, {t['ci95'][1]:.2f}]), success {summary['success_rate']:.0%}, "
+            f"eta {summary['eta']:.3f}, Q {summary['quality']:.4f}, energy {summary['energy_j']:.4f} J "
+            f"over {summary['episodes']} episodes")

@@ -1,0 +1,351 @@
+"""Batched simulator: B copies of the system stepped in one call, with per-copy autoreset.
+
+The dynamics are written once, here, over arrays with a leading batch axis. The PettingZoo
+``ParallelEnv`` (:mod:`uav_marl.env`) is the B = 1 view of this class, so the two can never drift
+apart. Trainers use this class directly: each agent's observations, rewards and actions are arrays
+of shape ``(B, ...)``.
+
+Randomness: copy ``i`` owns its own ``numpy.random.Generator``; ``reset(seed=s)`` seeds copy ``i``
+with ``s + i`` (the Gymnasium vector-env convention), so copy ``i`` of a batch follows exactly the
+same episodes as a single env reset with seed ``s + i`` and given the same actions. Fading is drawn
+in blocks of ``FADING_BLOCK`` slots per copy to amortise generator calls; the draws a copy sees
+depend only on its own history.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from uav_marl import physics
+from uav_marl.config import EnvConfig
+
+CHANNEL_AGENT = "channel_agent"
+CONTINUOUS_AGENT = "continuous_agent"
+POWER_AGENT = "power_agent"
+
+LAYOUTS: dict[str, tuple[str, ...]] = {
+    "hybrid": (CHANNEL_AGENT, CONTINUOUS_AGENT),
+    "ep": (CHANNEL_AGENT, CONTINUOUS_AGENT),
+    "triple": (CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT),
+}
+
+FADING_BLOCK = 128
+
+
+def check_layout(layout: str) -> str:
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: {layout!r} is not allowed; expected one of {', '.join(LAYOUTS)}")
+    return layout
+
+
+def continuous_has_power(layout: str) -> bool:
+    """Whether the continuous agent's action holds the transmit powers (only in 'hybrid')."""
+    return layout == "hybrid"
+
+
+def observation_sizes(config: EnvConfig) -> dict[str, int]:
+    """Length of each agent's observation vector and of the global state."""
+    n, m = config.num_users, config.num_channels
+    time = int(config.observe_time)
+    positions = 2 * n if config.observes_positions else 0
+    return {
+        CHANNEL_AGENT: n + n * m + time,
+        CONTINUOUS_AGENT: n + n * m + 2 + positions + time,
+        POWER_AGENT: n + n * m + 2 + positions + time,
+        "state": n + n * m + 2 + 2 * n + 1,
+    }
+
+
+def build_spaces(config: EnvConfig, layout: str) -> tuple[dict[str, spaces.Space], dict[str, spaces.Space],
+                                                          spaces.Box]:
+    """Observation spaces, action spaces (per agent) and the state space, built once per env."""
+    n, m = config.num_users, config.num_channels
+    sizes = observation_sizes(config)
+    obs_spaces: dict[str, spaces.Space] = {}
+    act_spaces: dict[str, spaces.Space] = {}
+    for agent in LAYOUTS[check_layout(layout)]:
+        obs_spaces[agent] = spaces.Box(-1.0, 1.0, (sizes[agent],), np.float32)
+    if config.channel_action == "joint":
+        act_spaces[CHANNEL_AGENT] = spaces.Discrete((m + 1) ** n)
+    else:
+        act_spaces[CHANNEL_AGENT] = spaces.MultiDiscrete(np.full(n, m + 1, dtype=np.int64))
+    cont_dim = 2 * n + 2 if continuous_has_power(layout) else n + 2
+    act_spaces[CONTINUOUS_AGENT] = spaces.Box(-1.0, 1.0, (cont_dim,), np.float32)
+    if layout == "triple":
+        act_spaces[POWER_AGENT] = spaces.Box(-1.0, 1.0, (n,), np.float32)
+    state_space = spaces.Box(-1.0, 1.0, (sizes["state"],), np.float32)
+    return obs_spaces, act_spaces, state_space
+
+
+def fixed_user_positions(config: EnvConfig) -> np.ndarray:
+    """(N, 2) user positions in m: the explicit ones, or a uniform draw from ``layout_seed``."""
+    if config.user_positions_m is not None:
+        return np.asarray(config.user_positions_m, dtype=np.float64)
+    rng = np.random.default_rng(config.layout_seed)
+    return rng.uniform(0.0, config.area_size_m, size=(config.num_users, 2))
+
+
+class UAVSemComVector:
+    """B copies of the UAV semantic-communication system (see :class:`uav_marl.env.UAVSemComEnv`
+    for the full spec of agents, actions, observations and rewards).
+
+    Args:
+        num_envs: B, number of copies.
+        layout: 'hybrid', 'ep' or 'triple'.
+        config: an :class:`EnvConfig` (defaults if None).
+        autoreset: reset finished copies inside ``step`` (their last observation is returned in
+            ``infos['final_obs']``). The single-agent-view env uses ``autoreset=False``.
+    """
+
+    def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | None = None,
+                 autoreset: bool = True) -> None:
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs: {num_envs} is out of range; allowed [1, inf)")
+        self.config = config if config is not None else EnvConfig()
+        self.layout = check_layout(layout)
+        self.num_envs = int(num_envs)
+        self.autoreset = autoreset
+        self.agents: tuple[str, ...] = LAYOUTS[layout]
+        self._obs_spaces, self._act_spaces, self.state_space = build_spaces(self.config, layout)
+        cfg = self.config
+        self._n, self._m = cfg.num_users, cfg.num_channels
+        self._weights = cfg.quality_weights
+        self._energy_args = (cfg.latent_size, cfg.enc_coeff, cfg.enc_freq_hz, cfg.enc_cycles,
+                             cfg.dec_coeff, cfg.dec_freq_hz, cfg.dec_cycles)
+        overhead_cnr = cfg.ref_gain * cfg.uav_height_m ** (-cfg.path_loss_exponent) / cfg.noise_power_w
+        low_db, high_db = cfg.cnr_obs_range_db
+        # obs = a * 10 log10(Gamma) + b maps [low_db, high_db] relative to the overhead LoS CNR to [-1, 1].
+        self._cnr_scale = 2.0 / (high_db - low_db)
+        self._cnr_offset = -1.0 - self._cnr_scale * (low_db + 10.0 * np.log10(overhead_cnr))
+        self._layout_positions = fixed_user_positions(cfg)
+        b, n = self.num_envs, self._n
+        self.users_xy_m = np.broadcast_to(self._layout_positions, (b, n, 2)).copy()
+        self.uav_xy_m = np.zeros((b, 2))
+        self.remaining_bits = np.zeros((b, n))
+        self.step_count = np.zeros(b, dtype=np.int64)
+        self.cnr = np.zeros((b, n, self._m))
+        self._rngs: list[np.random.Generator] = []
+        self._fading = np.zeros((b, FADING_BLOCK, n, self._m))
+        self._fading_pos = np.full(b, FADING_BLOCK, dtype=np.int64)
+        self._all = np.arange(b)
+        self._needs_reset = True
+        self.last_info: dict[str, np.ndarray] = {}
+
+    # Spaces ------------------------------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Space:
+        """One copy's observation space of ``agent`` (the same object every call)."""
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        """One copy's action space of ``agent`` (the same object every call)."""
+        return self._act_spaces[agent]
+
+    # Episode control ---------------------------------------------------------------------------
+    def reset(self, seed: int | Sequence[int] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Reset every copy. ``seed`` int s seeds copy i with s + i; a sequence gives one seed per copy."""
+        if seed is not None or not self._rngs:
+            self._seed(seed)
+        self._reset_copies(self._all)
+        self._needs_reset = False
+        self._draw_cnr(self._all)
+        return self._observations(), {}
+
+    def _seed(self, seed: int | Sequence[int] | None) -> None:
+        if seed is None:
+            root = np.random.SeedSequence()
+            self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
+        else:
+            seeds = [int(seed) + i for i in range(self.num_envs)] if np.isscalar(seed) else list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed: expected {self.num_envs} seeds (num_envs), got {len(seeds)}")
+            self._rngs = [np.random.default_rng(s) for s in seeds]
+        self._fading_pos[:] = FADING_BLOCK
+
+    def _reset_copies(self, idx: np.ndarray) -> None:
+        cfg = self.config
+        self.uav_xy_m[idx] = cfg.uav_start_xy_m
+        self.remaining_bits[idx] = cfg.data_bits
+        self.step_count[idx] = 0
+        if cfg.randomize_users:
+            for i in idx:
+                self.users_xy_m[i] = self._rngs[i].uniform(0.0, cfg.area_size_m, size=(self._n, 2))
+
+    def _draw_cnr(self, idx: np.ndarray) -> None:
+        """Next slot's fading for copies ``idx`` and their CNR at the current UAV position."""
+        exhausted = idx[self._fading_pos[idx] >= FADING_BLOCK]
+        for i in exhausted:
+            g = physics.rician_fading(self._rngs[i], (FADING_BLOCK, self._n, self._m), self.config.rician_k)
+            self._fading[i] = g.real**2 + g.imag**2
+            self._fading_pos[i] = 0
+        power_gain = self._fading[idx, self._fading_pos[idx]]
+        self._fading_pos[idx] += 1
+        cfg = self.config
+        dist = physics.distance_m(self.uav_xy_m[idx], self.users_xy_m[idx], cfg.uav_height_m)
+        beta = physics.large_scale_gain(dist, cfg.ref_gain, cfg.path_loss_exponent)
+        # eq. (7) with |g|^2 already drawn: Gamma = beta |g|^2 / sigma^2.
+        self.cnr[idx] = beta[..., None] * power_gain / cfg.noise_power_w
+
+    # Actions -----------------------------------------------------------------------------------
+    def decode_actions(self, actions: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """Validate normalised actions and map them to physical values (B, ...) arrays.
+
+        Returns a dict with ``channel`` (B, N) ints 0..M, ``eta`` (B, N), ``power_w`` (B, N) and
+        ``move_m`` (B, 2). Continuous values outside [-1, 1] are clipped; NaN/inf, a wrong shape, a
+        missing or unknown agent, or a channel index outside 0..M raise ValueError.
+        """
+        unknown = sorted(set(actions) - set(self.agents))
+        if unknown:
+            raise ValueError(f"actions: unknown agent(s) {unknown}; agents are {list(self.agents)}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"actions: missing action for agent(s) {missing}")
+        cfg, b, n = self.config, self.num_envs, self._n
+        channel = self._decode_channel(actions[CHANNEL_AGENT])
+        cont = self._continuous(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT])
+        eta = cfg.eta_min + 0.5 * (cont[:, :n] + 1.0) * (1.0 - cfg.eta_min)
+        move = cont[:, -2:] * cfg.max_move_m
+        if self.layout == "hybrid":
+            power = 0.5 * (cont[:, n:2 * n] + 1.0) * cfg.max_power_w
+        elif self.layout == "triple":
+            power = 0.5 * (self._continuous(POWER_AGENT, actions[POWER_AGENT]) + 1.0) * cfg.max_power_w
+        else:  # Equal Power benchmark: every user at P_max.
+            power = np.full((b, n), cfg.max_power_w)
+        return {"channel": channel, "eta": eta, "power_w": power, "move_m": move}
+
+    def _batched(self, agent: str, action: Any, single_shape: tuple[int, ...]) -> np.ndarray:
+        arr = np.asarray(action)
+        if arr.shape == single_shape and self.num_envs == 1:
+            arr = arr[None]
+        if arr.shape != (self.num_envs, *single_shape):
+            raise ValueError(f"{agent}: action has shape {arr.shape}; expected {single_shape} per copy "
+                             f"({(self.num_envs, *single_shape)} for {self.num_envs} copies)")
+        if arr.dtype.kind not in "biuf":
+            raise ValueError(f"{agent}: action must be numeric, got dtype {arr.dtype}")
+        if arr.dtype.kind == "f":
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                where = np.argwhere(bad)[0]
+                raise ValueError(f"{agent}: action index {tuple(int(i) for i in where[1:])} is "
+                                 f"{arr[tuple(where)]} (copy {int(where[0])}); NaN and inf are not allowed")
+        return arr
+
+    def _continuous(self, agent: str, action: Any) -> np.ndarray:
+        space = self._act_spaces[agent]
+        arr = self._batched(agent, action, space.shape)
+        return np.clip(arr.astype(np.float64, copy=False), -1.0, 1.0)
+
+    def _decode_channel(self, action: Any) -> np.ndarray:
+        space = self._act_spaces[CHANNEL_AGENT]
+        n, m = self._n, self._m
+        arr = self._batched(CHANNEL_AGENT, action, space.shape)
+        if arr.dtype.kind == "f" and np.any(arr != np.round(arr)):
+            raise ValueError(f"{CHANNEL_AGENT}: channel actions must be integers")
+        arr = arr.astype(np.int64)
+        if isinstance(space, spaces.Discrete):
+            if np.any((arr < 0) | (arr >= space.n)):
+                raise ValueError(f"{CHANNEL_AGENT}: joint channel code must lie in [0, {space.n - 1}]")
+            # Code = sum_n I_n (M+1)^(n-1): user 1 is the least significant digit.
+            return (arr[:, None] // (m + 1) ** np.arange(n)) % (m + 1)
+        bad = (arr < 0) | (arr > m)
+        if bad.any():
+            where = np.argwhere(bad)[0]
+            raise ValueError(f"{CHANNEL_AGENT}: action index {int(where[1])} is {int(arr[tuple(where)])}; "
+                             f"allowed channels are 0..{m} (0 = not scheduled)")
+        return arr
+
+    # Dynamics ----------------------------------------------------------------------------------
+    def step(self, actions: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray],
+                                                       np.ndarray, np.ndarray, dict[str, Any]]:
+        """Advance every copy by one slot.
+
+        Returns (observations, rewards, terminated, truncated, infos): per-agent (B, obs) float32
+        and (B,) float64 arrays, (B,) bools shared by all agents, and an info dict of (B, ...) arrays
+        (see the env spec). With autoreset, finished copies start a new episode and
+        ``infos['final_obs']`` holds their last observation per agent.
+        """
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        cfg = self.config
+        decoded = self.decode_actions(actions)
+        remaining = self.remaining_bits
+        # Users that have finished no longer transmit (they would only add interference).
+        channel = np.where(remaining > 0.0, decoded["channel"], 0)
+        sinr = physics.noma_sinr(decoded["power_w"], self.cnr, channel)
+        rate = physics.rate_bps(sinr, cfg.bandwidth_hz)
+        delivered = np.minimum(rate * cfg.slot_s, remaining)
+        self.remaining_bits = remaining = remaining - delivered
+        eta = decoded["eta"]
+        quality = physics.reconstruction_quality(eta, self._weights)
+        energy = physics.computation_energy_j(eta, *self._energy_args)
+        per_user_utility = cfg.quality_weight * quality - (1.0 - cfg.quality_weight) * energy
+        if cfg.utility_reward == "per_bit":
+            utility = np.sum(delivered / cfg.data_bits * per_user_utility, axis=-1)
+        else:  # literal eq. (14): the whole utility every slot.
+            utility = np.sum(per_user_utility, axis=-1)
+        target = self.uav_xy_m + decoded["move_m"]
+        out_of_area = np.any((target < 0.0) | (target > cfg.area_size_m), axis=-1)
+        self.uav_xy_m = np.clip(target, 0.0, cfg.area_size_m)
+        self.step_count += 1
+        terminated = np.all(remaining <= 0.0, axis=-1)
+        truncated = ~terminated & (self.step_count >= cfg.max_steps)
+        base_reward = -cfg.time_penalty_per_s * cfg.slot_s + utility + cfg.fail_penalty * truncated
+        rewards = {CHANNEL_AGENT: base_reward,
+                   CONTINUOUS_AGENT: base_reward + cfg.out_of_area_penalty * out_of_area}
+        if POWER_AGENT in self.agents:
+            rewards[POWER_AGENT] = base_reward
+        done = terminated | truncated
+        info: dict[str, Any] = {
+            "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining.copy(),
+            "cnr": self.cnr.copy(), "channel": channel, "power_w": decoded["power_w"], "eta": eta,
+            "uav_xy_m": self.uav_xy_m.copy(), "quality": quality, "energy_j": energy,
+            "out_of_area": out_of_area, "mission_time_s": self.step_count * cfg.slot_s,
+            "success": terminated.copy(), "done": done,
+        }
+        self._draw_cnr(self._all)
+        if self.autoreset and done.any():
+            info["final_obs"] = self._observations()
+            finished = np.flatnonzero(done)
+            self._reset_copies(finished)
+            self._draw_cnr(finished)
+        elif done.all():
+            self._needs_reset = True
+        self.last_info = info
+        return self._observations(), rewards, terminated, truncated, info
+
+    # Observations ------------------------------------------------------------------------------
+    def _features(self) -> tuple[np.ndarray, ...]:
+        cfg = self.config
+        b = self.num_envs
+        residual = self.remaining_bits / cfg.data_bits
+        cnr_obs = np.clip(self._cnr_scale * 10.0 * np.log10(np.maximum(self.cnr, 1e-300)) + self._cnr_offset,
+                          -1.0, 1.0).reshape(b, -1)
+        uav = self.uav_xy_m * (2.0 / cfg.area_size_m) - 1.0
+        users = (self.users_xy_m * (2.0 / cfg.area_size_m) - 1.0).reshape(b, -1)
+        time = (self.step_count / cfg.max_steps)[:, None]
+        return residual, cnr_obs, uav, users, time
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        cfg = self.config
+        residual, cnr_obs, uav, users, time = self._features()
+        channel_parts = [residual, cnr_obs]
+        cont_parts = [residual, cnr_obs, uav]
+        if cfg.observes_positions:
+            cont_parts.append(users)
+        if cfg.observe_time:
+            channel_parts.append(time)
+            cont_parts.append(time)
+        obs = {CHANNEL_AGENT: np.concatenate(channel_parts, axis=-1).astype(np.float32)}
+        cont = np.concatenate(cont_parts, axis=-1).astype(np.float32)
+        obs[CONTINUOUS_AGENT] = cont
+        if POWER_AGENT in self.agents:
+            obs[POWER_AGENT] = cont.copy()
+        return obs
+
+    def state(self) -> np.ndarray:
+        """(B, state_dim) global state: remaining data, CNR, UAV and user positions, elapsed time."""
+        residual, cnr_obs, uav, users, time = self._features()
+        return np.concatenate([residual, cnr_obs, uav, users, time], axis=-1).astype(np.float32)
