@@ -8,12 +8,15 @@ Hybrid Action Reinforcement Learning", GLOBECOM 2023. Interpretations of the pap
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = [
     "distance_m",
     "large_scale_gain",
     "rician_fading",
+    "rician_power_gain",
     "channel_to_noise_ratio",
     "noma_sinr",
     "rate_bps",
@@ -76,6 +79,29 @@ def rician_fading(rng: np.random.Generator, shape: tuple[int, ...], k_factor: fl
     return los + nlos
 
 
+def rician_power_gain(rng: np.random.Generator, shape: tuple[int, ...], k_factor: float) -> np.ndarray:
+    """|g|^2 of eq. (5) drawn directly: the same distribution as ``abs(rician_fading(...))**2``.
+
+    CN(0, 1) is circularly symmetric, so |e^{j phi} a + z| has the law of |a + z| for any phase phi:
+    |g|^2 = (sqrt(K/(K+1)) + x sqrt(1/(2(K+1))))^2 + (y sqrt(1/(2(K+1))))^2 with x, y ~ N(0, 1).
+    Used by the simulator, which needs only the power gain; half the random draws of the complex form.
+
+    Args:
+        rng: numpy Generator every draw comes from.
+        shape: output shape, e.g. (..., N, M).
+        k_factor: K, Rician factor (linear, >= 0).
+
+    Returns:
+        float64 array of ``shape``, the fading power gain (mean 1).
+    """
+    k = float(k_factor)
+    xy = rng.standard_normal(size=(2, *shape))
+    xy *= np.sqrt(0.5 / (k + 1.0))
+    xy[0] += np.sqrt(k / (k + 1.0))
+    xy *= xy
+    return xy[0] + xy[1]
+
+
 def channel_to_noise_ratio(beta: np.ndarray, fading: np.ndarray, noise_power_w: float) -> np.ndarray:
     """Channel-to-noise ratio, eqs. (3) and (7): Gamma_{n,m} = |h_{n,m}|^2 / sigma^2.
 
@@ -111,20 +137,24 @@ def noma_sinr(power_w: np.ndarray, cnr: np.ndarray, channel: np.ndarray) -> np.n
     """
     power = np.asarray(power_w, dtype=np.float64)
     channel = np.asarray(channel)
-    num_users = power.shape[-1]
-    scheduled = channel > 0
-    column = np.where(scheduled, channel - 1, 0)
-    gain = np.take_along_axis(np.asarray(cnr, dtype=np.float64), column[..., None], axis=-1)[..., 0]
-    received = np.where(scheduled, power * gain, 0.0)
-    # pair[..., n, i]: user i shares user n's channel and is decoded after n.
-    p_n, p_i = power[..., :, None], power[..., None, :]
-    r_n, r_i = received[..., :, None], received[..., None, :]
-    index = np.arange(num_users)
-    later_index = index[None, :] > index[:, None]
-    decoded_after = (p_i < p_n) | ((p_i == p_n) & ((r_i < r_n) | ((r_i == r_n) & later_index)))
-    same_channel = (channel[..., :, None] == channel[..., None, :]) & scheduled[..., None, :]
-    interference = np.sum(np.where(same_channel & decoded_after, r_i, 0.0), axis=-1)
+    cnr = np.asarray(cnr, dtype=np.float64)
+    num_channels = cnr.shape[-1]
+    # One-hot over channels 1..M picks each user's CNR column; unscheduled users (0) get gain 0.
+    gain = np.add.reduce(cnr * (channel[..., None] == _channel_numbers(num_channels)), axis=-1)
+    received = power * gain
+    # SIC position: sort by descending power, then descending received power, then index (lexsort
+    # is stable, so equal keys keep index order); position[n] < position[i] means n is decoded first.
+    order = np.lexsort((-received, -power), axis=-1)
+    position = np.argsort(order, axis=-1)
+    r_i = received[..., None, :]
+    decoded_after = (position[..., None, :] > position[..., :, None]) & (channel[..., :, None] == channel[..., None, :])
+    interference = np.add.reduce(r_i * decoded_after, axis=-1)
     return received / (1.0 + interference)
+
+
+@functools.cache
+def _channel_numbers(num_channels: int) -> np.ndarray:
+    return np.arange(1, num_channels + 1)
 
 
 def rate_bps(sinr: np.ndarray, bandwidth_hz: float) -> np.ndarray:

@@ -121,6 +121,7 @@ class UAVSemComVector:
         # obs = a * 10 log10(Gamma) + b maps [low_db, high_db] relative to the overhead LoS CNR to [-1, 1].
         self._cnr_scale = 2.0 / (high_db - low_db)
         self._cnr_offset = -1.0 - self._cnr_scale * (low_db + 10.0 * np.log10(overhead_cnr))
+        self._max_steps = cfg.max_steps
         self._layout_positions = fixed_user_positions(cfg)
         b, n = self.num_envs, self._n
         self.users_xy_m = np.broadcast_to(self._layout_positions, (b, n, 2)).copy()
@@ -167,6 +168,9 @@ class UAVSemComVector:
 
     def _reset_copies(self, idx: np.ndarray) -> None:
         cfg = self.config
+        # Replace rather than write in place: the last step's infos hold the previous arrays.
+        self.uav_xy_m = self.uav_xy_m.copy()
+        self.remaining_bits = self.remaining_bits.copy()
         self.uav_xy_m[idx] = cfg.uav_start_xy_m
         self.remaining_bits[idx] = cfg.data_bits
         self.step_count[idx] = 0
@@ -176,18 +180,25 @@ class UAVSemComVector:
 
     def _draw_cnr(self, idx: np.ndarray) -> None:
         """Next slot's fading for copies ``idx`` and their CNR at the current UAV position."""
-        exhausted = idx[self._fading_pos[idx] >= FADING_BLOCK]
-        for i in exhausted:
-            g = physics.rician_fading(self._rngs[i], (FADING_BLOCK, self._n, self._m), self.config.rician_k)
-            self._fading[i] = g.real**2 + g.imag**2
-            self._fading_pos[i] = 0
-        power_gain = self._fading[idx, self._fading_pos[idx]]
-        self._fading_pos[idx] += 1
+        positions = self._fading_pos[idx]
+        if positions.max() >= FADING_BLOCK:
+            for i in idx[positions >= FADING_BLOCK]:
+                self._fading[i] = physics.rician_power_gain(self._rngs[i], (FADING_BLOCK, self._n, self._m),
+                                                            self.config.rician_k)
+                self._fading_pos[i] = 0
+            positions = self._fading_pos[idx]
+        power_gain = self._fading[idx, positions]
+        self._fading_pos[idx] = positions + 1
         cfg = self.config
         dist = physics.distance_m(self.uav_xy_m[idx], self.users_xy_m[idx], cfg.uav_height_m)
         beta = physics.large_scale_gain(dist, cfg.ref_gain, cfg.path_loss_exponent)
-        # eq. (7) with |g|^2 already drawn: Gamma = beta |g|^2 / sigma^2.
-        self.cnr[idx] = beta[..., None] * power_gain / cfg.noise_power_w
+        # eqs. (3), (7): Gamma = beta |g|^2 / sigma^2, |g|^2 drawn by rician_power_gain.
+        cnr = beta[..., None] * power_gain * (1.0 / cfg.noise_power_w)
+        if idx is self._all:
+            self.cnr = cnr  # a fresh array: infos may keep the previous one without a copy
+        else:
+            self.cnr = self.cnr.copy()
+            self.cnr[idx] = cnr
 
     # Actions -----------------------------------------------------------------------------------
     def decode_actions(self, actions: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -225,18 +236,17 @@ class UAVSemComVector:
                              f"({(self.num_envs, *single_shape)} for {self.num_envs} copies)")
         if arr.dtype.kind not in "biuf":
             raise ValueError(f"{agent}: action must be numeric, got dtype {arr.dtype}")
-        if arr.dtype.kind == "f":
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                where = np.argwhere(bad)[0]
-                raise ValueError(f"{agent}: action index {tuple(int(i) for i in where[1:])} is "
-                                 f"{arr[tuple(where)]} (copy {int(where[0])}); NaN and inf are not allowed")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            where = np.argwhere(~np.isfinite(arr))[0]
+            raise ValueError(f"{agent}: action index {tuple(int(i) for i in where[1:])} is "
+                             f"{arr[tuple(where)]} (copy {int(where[0])}); NaN and inf are not allowed")
         return arr
 
     def _continuous(self, agent: str, action: Any) -> np.ndarray:
         space = self._act_spaces[agent]
         arr = self._batched(agent, action, space.shape)
-        return np.clip(arr.astype(np.float64, copy=False), -1.0, 1.0)
+        # np.minimum/maximum: np.clip's Python wrapper costs more than the work at small B.
+        return np.minimum(np.maximum(arr.astype(np.float64, copy=False), -1.0), 1.0)
 
     def _decode_channel(self, action: Any) -> np.ndarray:
         space = self._act_spaces[CHANNEL_AGENT]
@@ -283,15 +293,15 @@ class UAVSemComVector:
         energy = physics.computation_energy_j(eta, *self._energy_args)
         per_user_utility = cfg.quality_weight * quality - (1.0 - cfg.quality_weight) * energy
         if cfg.utility_reward == "per_bit":
-            utility = np.sum(delivered / cfg.data_bits * per_user_utility, axis=-1)
+            utility = np.add.reduce(delivered * per_user_utility, axis=-1) * (1.0 / cfg.data_bits)
         else:  # literal eq. (14): the whole utility every slot.
-            utility = np.sum(per_user_utility, axis=-1)
+            utility = np.add.reduce(per_user_utility, axis=-1)
         target = self.uav_xy_m + decoded["move_m"]
-        out_of_area = np.any((target < 0.0) | (target > cfg.area_size_m), axis=-1)
-        self.uav_xy_m = np.clip(target, 0.0, cfg.area_size_m)
+        out_of_area = np.logical_or.reduce((target < 0.0) | (target > cfg.area_size_m), axis=-1)
+        self.uav_xy_m = np.minimum(np.maximum(target, 0.0), cfg.area_size_m)
         self.step_count += 1
-        terminated = np.all(remaining <= 0.0, axis=-1)
-        truncated = ~terminated & (self.step_count >= cfg.max_steps)
+        terminated = np.logical_and.reduce(remaining <= 0.0, axis=-1)
+        truncated = ~terminated & (self.step_count >= self._max_steps)
         base_reward = -cfg.time_penalty_per_s * cfg.slot_s + utility + cfg.fail_penalty * truncated
         rewards = {CHANNEL_AGENT: base_reward,
                    CONTINUOUS_AGENT: base_reward + cfg.out_of_area_penalty * out_of_area}
@@ -299,11 +309,11 @@ class UAVSemComVector:
             rewards[POWER_AGENT] = base_reward
         done = terminated | truncated
         info: dict[str, Any] = {
-            "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining.copy(),
-            "cnr": self.cnr.copy(), "channel": channel, "power_w": decoded["power_w"], "eta": eta,
-            "uav_xy_m": self.uav_xy_m.copy(), "quality": quality, "energy_j": energy,
+            "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining,
+            "cnr": self.cnr, "channel": channel, "power_w": decoded["power_w"], "eta": eta,
+            "uav_xy_m": self.uav_xy_m, "quality": quality, "energy_j": energy,
             "out_of_area": out_of_area, "mission_time_s": self.step_count * cfg.slot_s,
-            "success": terminated.copy(), "done": done,
+            "success": terminated, "done": done,
         }
         self._draw_cnr(self._all)
         if self.autoreset and done.any():
@@ -321,11 +331,11 @@ class UAVSemComVector:
         cfg = self.config
         b = self.num_envs
         residual = self.remaining_bits / cfg.data_bits
-        cnr_obs = np.clip(self._cnr_scale * 10.0 * np.log10(np.maximum(self.cnr, 1e-300)) + self._cnr_offset,
-                          -1.0, 1.0).reshape(b, -1)
+        cnr_db = 10.0 * np.log10(np.maximum(self.cnr, 1e-300))
+        cnr_obs = np.minimum(np.maximum(self._cnr_scale * cnr_db + self._cnr_offset, -1.0), 1.0).reshape(b, -1)
         uav = self.uav_xy_m * (2.0 / cfg.area_size_m) - 1.0
         users = (self.users_xy_m * (2.0 / cfg.area_size_m) - 1.0).reshape(b, -1)
-        time = (self.step_count / cfg.max_steps)[:, None]
+        time = (self.step_count / self._max_steps)[:, None]
         return residual, cnr_obs, uav, users, time
 
     def _observations(self) -> dict[str, np.ndarray]:
