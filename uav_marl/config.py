@@ -102,7 +102,7 @@ def _coerce(name: str, value: Any, annotation: Any, meta: dict) -> Any:
             return tuple(_coerce(f"{name}[{i}]", v, args[0], meta) for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{name}: expected a list of {len(args)} values, got {len(value)}")
-        return tuple(_coerce(f"{name}[{i}]", v, a, meta) for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_coerce(f"{name}[{i}]", v, a, meta) for i, (v, a) in enumerate(zip(value, args, strict=True)))
     raise TypeError(f"unsupported config annotation {annotation!r} for {name}")
 
 
