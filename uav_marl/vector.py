@@ -359,3 +359,39 @@ class UAVSemComVector:
         """(B, state_dim) global state: remaining data, CNR, UAV and user positions, elapsed time."""
         residual, cnr_obs, uav, users, time = self._features()
         return np.concatenate([residual, cnr_obs, uav, users, time], axis=-1).astype(np.float32)
+
+    # Snapshot (checkpoint / resume) -------------------------------------------------------------
+    # Kept as one separate pair so that trainers never read private attributes: a checkpoint taken
+    # with get_state() and restored with set_state() continues with exactly the same episodes.
+    _STATE_ARRAYS = ("users_xy_m", "uav_xy_m", "remaining_bits", "step_count", "cnr", "_fading", "_fading_pos")
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything that determines future steps given future actions: per-copy generator states,
+        the fading blocks drawn ahead, and the state arrays. Plain dicts, lists, ints and arrays."""
+        state: dict[str, Any] = {name: np.array(getattr(self, name), copy=True) for name in self._STATE_ARRAYS}
+        state["rng_states"] = [rng.bit_generator.state for rng in self._rngs]
+        state["needs_reset"] = bool(self._needs_reset)
+        state["num_envs"] = self.num_envs
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`get_state` snapshot taken from a simulator with the same config, layout
+        and number of copies; ValueError if it does not fit."""
+        if int(state.get("num_envs", -1)) != self.num_envs:
+            raise ValueError(f"set_state: snapshot has {state.get('num_envs')} copies; this simulator has "
+                             f"{self.num_envs}")
+        for name in self._STATE_ARRAYS:
+            current = getattr(self, name)
+            value = np.asarray(state[name])
+            if value.shape != current.shape:
+                raise ValueError(f"set_state: {name} has shape {value.shape}; expected {current.shape}")
+            setattr(self, name, value.astype(current.dtype, copy=True))
+        rngs = []
+        for rng_state in state["rng_states"]:
+            rng = np.random.default_rng()
+            rng.bit_generator.state = rng_state
+            rngs.append(rng)
+        if len(rngs) != self.num_envs:
+            raise ValueError(f"set_state: {len(rngs)} generator states for {self.num_envs} copies")
+        self._rngs = rngs
+        self._needs_reset = bool(state["needs_reset"])
