@@ -1,0 +1,23 @@
+# Fig. 4: mission time vs number of users N (data 100 Mb per user, lambda 0.5).
+# Keys are ExperimentSpec fields (trainers/experiments.py); unknown keys are errors.
+# env: EnvConfig overrides on top of env_config; train: TrainConfig overrides for the learners.
+figure: Fig. 4
+title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
+kind: sweep
+sweep_field: num_users
+sweep_values: [4, 5, 6, 7, 8]
+sweep_label: Number of users N
+methods: [greedy, hover, lower_bound]
+seeds: 3
+train_episodes: 1000
+eval_episodes: 100
+env_config: configs/default.yaml
+env:
+  data_bits: 100.0e+6
+  quality_weight: 0.5
+# --quick: tiny budgets for the test suite (seconds).
+quick:
+  sweep_values: [4, 8]
+  seeds: 2
+  train_episodes: 2
+  eval_episodes: 4

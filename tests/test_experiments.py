@@ -1,0 +1,120 @@
+"""The figure experiments (trainers/experiments.py): quick profiles end to end, resume, specs."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from trainers import experiments as ex
+from uav_marl.config import ConfigError
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("name", ex.EXPERIMENTS)
+def test_quick_profile_end_to_end(name: str, tmp_path: Path) -> None:
+    assert ex.main([name, "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
+    out = tmp_path / name
+    experiment = ex.load_experiment(name, quick=True)
+    runs = rows(out / "runs.csv")
+    assert len(runs) == len(ex.make_jobs(experiment))
+    assert len({r["config_hash"] for r in runs}) == len(runs)
+    summary = rows(out / "summary.csv")
+    assert summary and set(ex.SUMMARY_FIELDS) <= set(summary[0])
+    methods = {r["method"] for r in summary}
+    assert methods == set(experiment.spec.methods)
+    for r in summary:
+        assert float(r["ci_low"]) <= float(r["mean"]) <= float(r["ci_high"])
+    png = (out / "figure.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    if name == "training":
+        for method in experiment.spec.methods:
+            if method in ex.RL_METHODS:
+                assert any(r["metric"] == "train_mission_time_s" and r["method"] == method for r in summary)
+
+
+def test_resume_reruns_only_missing_jobs(tmp_path: Path) -> None:
+    args = ["users", "--quick", "--out", str(tmp_path), "--no-progress"]
+    assert ex.main(args) == 0
+    runs_path = tmp_path / "users" / "runs.csv"
+    first = rows(runs_path)
+    removed = next(r for r in first if r["method"] == "greedy")
+    kept = [r for r in first if r is not removed]
+    # An interrupted sweep: one row missing and a half-written last line.
+    with runs_path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=ex.RUN_FIELDS)
+        writer.writeheader()
+        writer.writerows(kept)
+        f.write("users,greedy,4,0,deadbeef")
+    assert ex.main(args) == 0
+    second = rows(runs_path)
+    complete = [r for r in second if r.get("finished_at")]
+    assert len(complete) == len(first)
+    # Kept rows are untouched; only the removed job ran again, and the same job gives the same result.
+    assert complete[:len(kept)] == kept
+    rerun = complete[-1]
+    assert rerun["config_hash"] == removed["config_hash"]
+    assert rerun["mission_time_s"] == removed["mission_time_s"]
+    # A third run has nothing to do.
+    assert ex.main(args) == 0
+    assert [r for r in rows(runs_path) if r.get("finished_at")] == complete
+
+
+def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
+    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
+    assert ex.main(["datasize", "--quick", "--out", str(serial), "--no-progress"]) == 0
+    assert ex.main(["datasize", "--quick", "--out", str(parallel), "--jobs", "2", "--no-progress"]) == 0
+
+    def results(root: Path) -> dict[str, str]:
+        return {r["config_hash"]: r["mission_time_s"] for r in rows(root / "datasize" / "runs.csv")}
+
+    assert results(serial) == results(parallel)
+
+
+def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:
+    base = ["lambda", "--quick", "--out", str(tmp_path), "--no-progress"]
+    assert ex.main(base) == 0
+    before = len(rows(tmp_path / "lambda" / "runs.csv"))
+    assert ex.main([*base, "--seeds", "3"]) == 0
+    after = rows(tmp_path / "lambda" / "runs.csv")
+    experiment = ex.load_experiment("lambda", quick=True)
+    new_seed_jobs = [m for m in experiment.spec.methods if m not in ex.REFERENCE_METHODS]
+    assert len(after) == before + len(new_seed_jobs) * len(experiment.spec.sweep_values)
+
+
+def test_spec_schema_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
+    path = tmp_path / "users.yaml"
+    path.write_text((ex.CONFIG_DIR / "users.yaml").read_text() + "\nbogus: 1\n")
+    with pytest.raises(ConfigError, match="bogus"):
+        ex.load_experiment(path)
+    path.write_text((ex.CONFIG_DIR / "users.yaml").read_text().replace("num_users", "num_user"))
+    with pytest.raises(ConfigError, match="num_user"):
+        ex.load_experiment(path)
+    with pytest.raises(ConfigError, match="seeds"):
+        ex.load_experiment("users", seeds=0)
+    with pytest.raises(ConfigError, match="methods"):
+        ex.load_experiment("users", methods=["greedy", "teleport"])
+
+
+def test_full_specs_load_with_paper_settings() -> None:
+    users = ex.load_experiment("users")
+    assert users.spec.sweep_values == (4, 5, 6, 7, 8) and users.spec.seeds >= 3
+    assert users.env.data_bits == 100e6 and users.env.quality_weight == 0.5
+    datasize = ex.load_experiment("datasize")
+    assert datasize.env_at(150).data_bits == 150e6 and datasize.env.num_users == 8
+    training = ex.load_experiment("training")
+    assert training.spec.train_episodes == 5000 and training.env.num_users == 5
+    lam = ex.load_experiment("lambda")
+    assert min(lam.spec.sweep_values) == 0 and max(lam.spec.sweep_values) == 1
+
+
+def test_student_t_interval() -> None:
+    s = ex.stats([1.0, 2.0, 3.0])
+    assert s["n"] == 3 and s["mean"] == 2.0 and s["std"] == 1.0
+    assert s["ci95"] == pytest.approx(4.303 / 3**0.5)
+    assert ex.stats([5.0])["ci95"] == 0.0
