@@ -255,10 +255,24 @@ def test_config_is_frozen_and_replace_validates():
     assert EnvConfig(max_time_s=10.0, slot_s=0.3).max_steps == 34
 
 
-@pytest.mark.xfail(strict=True, reason="config._coerce rejects numpy integer scalars (np.int64 is not an int "
-                                       "subclass): EnvConfig(num_users=np.int64(5)) raises ConfigError")
-def test_numpy_integer_scalars_are_integers():
+@pytest.mark.xfail(strict=True, reason="config._coerce (lines 82, 91) accepts only Python int/float: "
+                                       "EnvConfig(num_users=np.int64(5)) raises 'expected an integer', and "
+                                       "EnvConfig(max_power_w=np.float32(2.0)) 'expected a number'")
+def test_numpy_scalars_are_accepted():
+    # e.g. a sweep over np.arange(4, 9) or values read back from a float32 array
     assert EnvConfig(num_users=np.int64(5), latent_size=np.int32(512)).num_users == 5
+    assert EnvConfig(max_power_w=np.float32(2.0)).max_power_w == 2.0
+
+
+def test_config_mapping_given_to_the_env():
+    assert uav_marl.parallel_env(config={"num_users": 4}, num_channels=2).config.num_channels == 2
+    assert uav_marl.parallel_env(config={"num_users": 4}).config.num_users == 4
+    with pytest.raises(ConfigError, match="num_userz"):
+        uav_marl.parallel_env(config={"num_userz": 4})
+    with pytest.raises(ValueError, match="layout"):
+        uav_marl.parallel_env("quadruple")
+    with pytest.raises(ValueError, match="render_mode"):
+        uav_marl.parallel_env(render_mode="video")
 
 
 @settings(max_examples=40, deadline=None)
