@@ -447,3 +447,51 @@ def test_physics_is_what_the_env_uses():
     info = infos[CHANNEL_AGENT]
     sinr = physics.noma_sinr(info["power_w"], info["cnr"], info["channel"])
     np.testing.assert_allclose(info["rate_bps"], physics.rate_bps(sinr, env.config.bandwidth_hz), rtol=1e-12)
+
+
+def test_seed_sequence_and_unseeded_resets():
+    batch = UAVSemComVector(3, "hybrid", EnvConfig())
+    b_obs, _ = batch.reset(seed=[5, 9, 2])
+    single = uav_marl.parallel_env("hybrid")
+    s_obs, _ = single.reset(seed=9)
+    np.testing.assert_array_equal(b_obs[CHANNEL_AGENT][1], s_obs[CHANNEL_AGENT])
+    with pytest.raises(ValueError, match="seed"):
+        batch.reset(seed=[1, 2])
+    # Without a seed, fresh envs draw fresh entropy.
+    a = uav_marl.parallel_env("hybrid").reset()[0][CHANNEL_AGENT]
+    b = uav_marl.parallel_env("hybrid").reset()[0][CHANNEL_AGENT]
+    assert not np.array_equal(a, b)
+
+
+def test_returned_arrays_are_not_overwritten_by_later_steps():
+    """Observations and infos handed out stay as they were when later steps run (no shared buffers)."""
+    rng = np.random.default_rng(0)
+    env = uav_marl.parallel_env("triple", **EASY)
+    obs0, _ = env.reset(seed=0)
+    kept = [({a: o.copy() for a, o in obs0.items()}, obs0, None, None)]
+    for _ in range(5):
+        obs, rewards, _, _, infos = env.step(random_actions(env, rng))
+        snapshot = {k: np.array(v, copy=True) for k, v in infos[CHANNEL_AGENT].items()}
+        kept.append(({a: o.copy() for a, o in obs.items()}, obs, snapshot, infos[CHANNEL_AGENT]))
+    for copy_obs, obs, copy_info, info in kept:
+        for agent in copy_obs:
+            np.testing.assert_array_equal(obs[agent], copy_obs[agent])
+        if info is not None:
+            for key, value in copy_info.items():
+                np.testing.assert_array_equal(np.asarray(info[key]), value, err_msg=key)
+    sim = UAVSemComVector(4, "hybrid", EnvConfig(**EASY))
+    policy_rng = np.random.default_rng(1)
+    obs, _ = sim.reset(seed=0)
+    history = []
+    for _ in range(20):
+        actions = {CHANNEL_AGENT: policy_rng.integers(0, 4, (4, 5)),
+                   CONTINUOUS_AGENT: policy_rng.uniform(-1, 1, (4, 12)).astype(np.float32)}
+        out = sim.step(actions)
+        history.append((out, [{a: o.copy() for a, o in out[0].items()}, {k: v.copy() for k, v in out[1].items()},
+                              {k: np.array(v, copy=True) for k, v in out[4].items() if k != "final_obs"}]))
+    for (obs, rewards, _, _, info), (obs_c, rewards_c, info_c) in history:
+        for agent in obs_c:
+            np.testing.assert_array_equal(obs[agent], obs_c[agent])
+            np.testing.assert_array_equal(rewards[agent], rewards_c[agent])
+        for key, value in info_c.items():
+            np.testing.assert_array_equal(info[key], value, err_msg=key)
