@@ -255,9 +255,6 @@ def test_config_is_frozen_and_replace_validates():
     assert EnvConfig(max_time_s=10.0, slot_s=0.3).max_steps == 34
 
 
-@pytest.mark.xfail(strict=True, reason="config._coerce (lines 82, 91) accepts only Python int/float: "
-                                       "EnvConfig(num_users=np.int64(5)) raises 'expected an integer', and "
-                                       "EnvConfig(max_power_w=np.float32(2.0)) 'expected a number'")
 def test_numpy_scalars_are_accepted():
     # e.g. a sweep over np.arange(4, 9) or values read back from a float32 array
     assert EnvConfig(num_users=np.int64(5), latent_size=np.int32(512)).num_users == 5

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
 import yaml
 
 T = TypeVar("T")
@@ -78,6 +79,8 @@ def _coerce(name: str, value: Any, annotation: Any, meta: dict) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{name}: expected true or false, got {value!r}")
         return value
+    if isinstance(value, (np.integer, np.floating)):
+        value = value.item()  # numpy scalars (e.g. from np.arange sweeps) become Python numbers
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
             raise ConfigError(f"{name}: expected an integer in {describe_range(meta)}, got {value!r}")
