@@ -66,14 +66,30 @@ def test_resume_reruns_only_missing_jobs(tmp_path: Path) -> None:
 
 
 def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
-    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
-    assert ex.main(["datasize", "--quick", "--out", str(serial), "--no-progress"]) == 0
-    assert ex.main(["datasize", "--quick", "--out", str(parallel), "--jobs", "2", "--no-progress"]) == 0
+    # A learner and a baseline in two spawned worker processes give the rows a serial run gives.
+    experiment = ex.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[150],
+                                    seeds=1)
+    serial = ex.run_experiment(experiment, tmp_path / "serial", jobs=1, progress=False)
+    parallel = ex.run_experiment(experiment, tmp_path / "parallel", jobs=2, progress=False)
+    assert serial["ran"] == parallel["ran"] == 2 and not parallel["failures"]
 
-    def results(root: Path) -> dict[str, str]:
-        return {r["config_hash"]: r["mission_time_s"] for r in rows(root / "datasize" / "runs.csv")}
+    def results(root: Path) -> dict[str, tuple[str, str]]:
+        return {r["config_hash"]: (r["mission_time_s"], r["eta"]) for r in rows(root / "datasize" / "runs.csv")}
 
-    assert results(serial) == results(parallel)
+    assert results(tmp_path / "serial") == results(tmp_path / "parallel")
+
+
+def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
+    # Fig. 6's runs are Fig. 4's N = 5 runs: the same hash, so the second experiment copies them.
+    users = ex.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[5], seeds=1)
+    training = ex.load_experiment("training", quick=True, methods=["hybrid", "greedy"], seeds=1)
+    assert {j.config_hash for j in ex.make_jobs(users)} == {j.config_hash for j in ex.make_jobs(training)}
+    ex.run_experiment(users, tmp_path, progress=False)
+    report = ex.run_experiment(training, tmp_path, progress=False)
+    assert report["reused"] == 2 and report["ran"] == 0
+    copied = rows(tmp_path / "training" / "runs.csv")
+    assert all(r["experiment"] == "training" for r in copied)
+    assert (tmp_path / "training" / next(r["history"] for r in copied if r["method"] == "hybrid")).exists()
 
 
 def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:

@@ -83,7 +83,7 @@ STYLES = {
 METRICS = ("mission_time_s", "success_rate", "eta", "quality", "energy_j")
 RUN_FIELDS = ("experiment", "method", "x", "seed", "config_hash", "mission_time_s", "mission_time_std",
               "mission_time_ci95", "success_rate", "eta", "quality", "energy_j", "train_episodes",
-              "eval_episodes", "wall_s", "history", "finished_at")
+              "eval_episodes", "wall_s", "history", "code_version", "finished_at")
 SUMMARY_FIELDS = ("experiment", "method", "x", "metric", "n", "mean", "std", "ci95", "ci_low", "ci_high")
 
 # Two-sided 95% Student-t quantiles for 1..30 degrees of freedom; 1.96 beyond.
@@ -249,7 +249,7 @@ class Job:
         if self.method not in REFERENCE_METHODS:
             payload.update(seed=self.seed, eval_episodes=self.eval_episodes, eval_seed=self.eval_seed)
         if self.method in RL_METHODS:
-            payload.update(train_episodes=self.train_episodes, train=self.train)
+            payload.update(train=self.train)  # holds layout, seed and the episode budget
         text = json.dumps(payload, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -274,7 +274,8 @@ def make_jobs(experiment: Experiment) -> list[Job]:
         for x in experiment.settings():
             env = as_dict(experiment.env_at(x))
             for seed in seeds:
-                train = experiment.train_values(method) if method in RL_METHODS else {}
+                train = resolved_train_config(experiment.train_values(method), method, seed,
+                                              spec_.train_episodes) if method in RL_METHODS else {}
                 jobs.append(Job(spec_.name, method, x, seed, env, spec_.train_episodes, spec_.eval_episodes,
                                 train))
 
@@ -283,6 +284,17 @@ def make_jobs(experiment: Experiment) -> list[Job]:
         return (not learner, -(job.train_episodes if learner else 0), -(job.x or 0), job.seed)
 
     return sorted(jobs, key=cost)
+
+
+def resolved_train_config(values: dict[str, Any], method: str, seed: int, episodes: int) -> dict[str, Any]:
+    """The full TrainConfig of a learner job as a plain dict (so equal settings hash equally,
+    whichever file or override they came from); the raw values if the trainer is not installed."""
+    values = {**values, "layout": method, "seed": seed, "episodes": episodes, "steps": None}
+    try:
+        cls = _train_config_class()
+    except ConfigError:
+        return values
+    return as_dict(from_mapping(cls, values))
 
 
 def _set_single_thread() -> None:
@@ -337,8 +349,21 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
                    eta=float(np.mean(result["eta"])), quality=float(np.mean(result["quality"])),
                    energy_j=float(np.mean(result["energy_j"])))
     row["wall_s"] = round(time.perf_counter() - started, 3)
+    row["code_version"] = code_version()
     row["finished_at"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     return row
+
+
+def code_version() -> str:
+    """Hash of the simulator's and trainers' sources: rows from different code can be told apart.
+
+    Not part of a job's config hash (editing a comment must not invalidate a sweep), only recorded.
+    """
+    digest = hashlib.sha256()
+    for path in sorted([*ROOT.glob("uav_marl/*.py"), *ROOT.glob("trainers/*.py")]):
+        if path.name not in ("experiments.py", "claims.py", "cli.py", "rllib.py"):
+            digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 # The learners ----------------------------------------------------------------------------------
@@ -371,15 +396,9 @@ def _train(job: Job, env: EnvConfig, run_dir: Path) -> tuple[Any, list[dict[str,
     """Train one learner; returns its deterministic policy and its per-episode history."""
     from trainers.loop import train
 
-    cls = _train_config_class()
-    names = {f.name for f in dataclasses.fields(cls)}
-    if "episodes" not in names:
-        raise ConfigError(f"TrainConfig has no 'episodes' budget field (fields: {', '.join(sorted(names))})")
-    values = {**job.train, "layout": job.method, "seed": job.seed, "episodes": job.train_episodes}
-    if "steps" in names:
-        values["steps"] = None
-    config = from_mapping(cls, values)
-    result = train(config, env, out_dir=run_dir, resume=False, progress=False)
+    config = from_mapping(_train_config_class(), job.train)
+    # The run directory is named by the job's hash: an interrupted job resumes from its checkpoint.
+    result = train(config, env, out_dir=run_dir, resume=True, progress=False)
     return result.policy(deterministic=True), _history_rows(result.history)
 
 
@@ -475,6 +494,8 @@ def run_experiment(experiment: Experiment, out_root: str | Path = "results", job
     runs_path = out_dir / "runs.csv"
     all_jobs = make_jobs(experiment)
     done = {row["config_hash"] for row in read_runs(runs_path)}
+    reused = reuse_sibling_runs(all_jobs, done, out_dir)
+    done |= reused
     pending = [job for job in all_jobs if job.config_hash not in done]
     failures: list[tuple[str, str]] = []
     bar = _progress_bar(len(all_jobs), len(all_jobs) - len(pending), experiment.spec.name, progress)
@@ -508,7 +529,39 @@ def run_experiment(experiment: Experiment, out_root: str | Path = "results", job
     write_summary(out_dir / "summary.csv", summary_rows)
     plot_experiment(experiment, summary_rows, out_dir / "figure.png")
     return {"out_dir": out_dir, "jobs": len(all_jobs), "ran": len(pending) - len(failures),
-            "skipped": len(all_jobs) - len(pending), "failures": failures, "elapsed_s": elapsed}
+            "skipped": len(all_jobs) - len(pending) - len(reused), "reused": len(reused), "failures": failures,
+            "elapsed_s": elapsed}
+
+
+def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[str]:
+    """Copy finished jobs with the same hash from the other experiments under the same root.
+
+    The settings overlap (Fig. 6's runs are Fig. 4's at N = 5; Fig. 5b's 100 Mb point is Fig. 4's
+    N = 8; Fig. 5a's lambda = 0.5 is Fig. 4's N = 5), and a job's hash covers everything that
+    determines its result, so a copy is exactly the row a re-run would give. Returns the hashes copied.
+    """
+    wanted = {job.config_hash: job for job in jobs if job.config_hash not in done
+              and job.method not in REFERENCE_METHODS}
+    copied: set[str] = set()
+    if not wanted:
+        return copied
+    for sibling in sorted(p for p in out_dir.parent.glob("*/runs.csv") if p.parent != out_dir):
+        for row in read_runs(sibling):
+            job = wanted.get(row["config_hash"])
+            if job is None or row["config_hash"] in copied:
+                continue
+            row = dict(row, experiment=job.experiment)
+            if row.get("history"):
+                source = sibling.parent / row["history"]
+                if not source.exists():
+                    continue
+                target = out_dir / "histories" / source.name
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_bytes(source.read_bytes())
+                row["history"] = str(target.relative_to(out_dir))
+            append_run(out_dir / "runs.csv", row)
+            copied.add(row["config_hash"])
+    return copied
 
 
 def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any) -> None:
@@ -768,8 +821,9 @@ def _plot_training(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="uav-marl experiment",
                                      description="Regenerate a figure of the paper (Sec. V) from seeded runs.")
-    parser.add_argument("name", choices=(*EXPERIMENTS, "all"),
-                        help="users (Fig. 4), datasize (Fig. 5b), lambda (Fig. 5a), training (Fig. 6), or all")
+    parser.add_argument("name", choices=(*EXPERIMENTS, "all", "report"),
+                        help="users (Fig. 4), datasize (Fig. 5b), lambda (Fig. 5a), training (Fig. 6), all; "
+                        "or report: the paper's claims checked against the runs under --out (OUT/claims.md)")
     parser.add_argument("--seeds", type=int, help="seeds per point (spec default: 3)")
     parser.add_argument("--episodes", type=int, help="training episodes per learner (overrides the spec)")
     parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per job (spec default: 100)")
@@ -792,6 +846,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--{option.replace('_', '-')}: {value} is out of range; allowed [1, inf)")
     if args.config and args.name == "all":
         parser.error("--config names one experiment; it cannot be used with 'all'")
+    if args.name == "report":
+        from trainers.claims import claims_markdown, evaluate_claims
+
+        try:
+            text = claims_markdown(evaluate_claims(args.out, quick=args.quick, seeds=args.seeds,
+                                                   train_episodes=args.episodes, eval_episodes=args.eval_episodes))
+        except ConfigError as err:
+            print(f"config error: {err}", file=sys.stderr)
+            return 2
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "claims.md").write_text(text)
+        print(text, end="")
+        return 0
     names = EXPERIMENTS if args.name == "all" else (args.name,)
     status = 0
     for name in names:
@@ -817,6 +884,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
         print(f"{name}: {report['ran']} jobs ran, {report['skipped']} already done, "
+              f"{report['reused']} copied from sibling experiments, "
               f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; "
               f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
         if report["failures"]:

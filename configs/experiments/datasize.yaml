@@ -7,16 +7,26 @@ sweep_field: data_bits
 sweep_values: [25, 50, 75, 100, 125, 150]
 sweep_scale: 1.0e+6  # display values in Mb, field in bits
 sweep_label: Data size per user (Mb)
-methods: [greedy, hover, lower_bound]
+methods: [hybrid, ep, triple, greedy, hover, lower_bound]
 seeds: 3
-train_episodes: 1000
+train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
 env_config: configs/default.yaml
 env:
   num_users: 8
   quality_weight: 0.5
+# --quick: tiny budgets for the test suite (seconds), not results.
 quick:
+  env:  # a strong channel and a short T_max: episodes of a few slots
+    ref_gain_db: -30.0
+    max_time_s: 20.0
+  train:  # a few tiny updates: the pipeline, not learning
+    num_envs: 2
+    rollout_steps: 10
+    num_minibatches: 2
+    update_epochs: 1
+    hidden_sizes: [16]
   sweep_values: [25, 150]
   seeds: 2
-  train_episodes: 2
+  train_episodes: 4
   eval_episodes: 4

@@ -7,16 +7,26 @@ kind: lambda
 sweep_field: quality_weight
 sweep_values: [0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0]
 sweep_label: Importance factor lambda
-methods: [greedy, analytic]
+methods: [hybrid, analytic]
 seeds: 3
-train_episodes: 1000
+train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
 env_config: configs/default.yaml
 env:
   num_users: 5
   data_bits: 100.0e+6
+# --quick: tiny budgets for the test suite (seconds), not results.
 quick:
+  env:  # a strong channel and a short T_max: episodes of a few slots
+    ref_gain_db: -30.0
+    max_time_s: 20.0
+  train:  # a few tiny updates: the pipeline, not learning
+    num_envs: 2
+    rollout_steps: 10
+    num_minibatches: 2
+    update_epochs: 1
+    hidden_sizes: [16]
   sweep_values: [0.0, 0.5, 1.0]
   seeds: 2
-  train_episodes: 2
+  train_episodes: 4
   eval_episodes: 4

@@ -7,17 +7,26 @@ kind: sweep
 sweep_field: num_users
 sweep_values: [4, 5, 6, 7, 8]
 sweep_label: Number of users N
-methods: [greedy, hover, lower_bound]
+methods: [hybrid, ep, triple, greedy, hover, lower_bound]
 seeds: 3
-train_episodes: 1000
+train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
 env_config: configs/default.yaml
 env:
   data_bits: 100.0e+6
   quality_weight: 0.5
-# --quick: tiny budgets for the test suite (seconds).
+# --quick: tiny budgets for the test suite (seconds), not results.
 quick:
+  env:  # a strong channel and a short T_max: episodes of a few slots
+    ref_gain_db: -30.0
+    max_time_s: 20.0
+  train:  # a few tiny updates: the pipeline, not learning
+    num_envs: 2
+    rollout_steps: 10
+    num_minibatches: 2
+    update_epochs: 1
+    hidden_sizes: [16]
   sweep_values: [4, 8]
   seeds: 2
-  train_episodes: 2
+  train_episodes: 4
   eval_episodes: 4
