@@ -252,7 +252,9 @@ def test_config_is_frozen_and_replace_validates():
     with pytest.raises(ConfigError, match="num_users"):
         cfg.replace(num_users=99)
     assert EnvConfig(ref_gain_db=-30).ref_gain == pytest.approx(1e-3)
-    assert EnvConfig(max_time_s=10.0, slot_s=0.3).max_steps == 34
+    # floor: an episode never runs past T_max (10 s / 0.3 s = 33 whole slots = 9.9 s)
+    assert EnvConfig(max_time_s=10.0, slot_s=0.3).max_steps == 33
+    assert EnvConfig(max_time_s=100.0, slot_s=1.0).max_steps == 100
 
 
 def test_numpy_scalars_are_accepted():

@@ -263,8 +263,8 @@ class EnvConfig:
 
     @property
     def max_steps(self) -> int:
-        """Number of slots in T_max."""
-        return max(1, int(math.ceil(self.max_time_s / self.slot_s - 1e-9)))
+        """Number of whole slots that fit in T_max (at least 1): an episode never runs past T_max."""
+        return max(1, int(math.floor(self.max_time_s / self.slot_s + 1e-9)))
 
     @property
     def max_move_m(self) -> float:

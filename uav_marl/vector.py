@@ -98,7 +98,9 @@ class UAVSemComVector:
         layout: 'hybrid', 'ep' or 'triple'.
         config: an :class:`EnvConfig` (defaults if None).
         autoreset: reset finished copies inside ``step`` (their last observation is returned in
-            ``infos['final_obs']``). The single-agent-view env uses ``autoreset=False``.
+            ``infos['final_obs']``). With ``autoreset=False`` (the ParallelEnv's B = 1 view, and
+            paired evaluation) a finished copy keeps stepping until ``reset`` (it has no data left
+            and pays the time penalty); callers mask finished copies out.
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | None = None,
@@ -253,7 +255,9 @@ class UAVSemComVector:
         n, m = self._n, self._m
         arr = self._batched(CHANNEL_AGENT, action, space.shape)
         if arr.dtype.kind == "f" and np.any(arr != np.round(arr)):
-            raise ValueError(f"{CHANNEL_AGENT}: channel actions must be integers")
+            where = np.argwhere(arr != np.round(arr))[0]
+            raise ValueError(f"{CHANNEL_AGENT}: action index {tuple(int(i) for i in where[1:])} is "
+                             f"{arr[tuple(where)]}; channel actions must be integers")
         arr = arr.astype(np.int64)
         if isinstance(space, spaces.Discrete):
             if np.any((arr < 0) | (arr >= space.n)):
