@@ -1,0 +1,153 @@
+"""``uav-marl train`` / ``evaluate`` end to end: smoke runs per layout, SIGKILL + resume, clear errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from uav_marl.cli import main as uav_main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--env-config", str(ROOT / "configs" / "easy.yaml"), "--set", "train.num_envs=4",
+        "--set", "train.rollout_steps=8", "--set", "train.hidden_sizes=[16]", "--quiet"]
+
+
+def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "uav_marl.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def read_rows(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.parametrize("flags, agents", [
+    (["--agents", "2"], {"channel_agent", "continuous_agent"}),
+    (["--power", "equal"], {"channel_agent", "continuous_agent"}),
+    (["--agents", "3"], {"channel_agent", "continuous_agent", "power_agent"}),
+])
+def test_two_update_smoke_training(tmp_path, flags, agents):
+    out = tmp_path / "run"
+    proc = run_cli("train", *flags, *TINY, "--steps", "64", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    rows = read_rows(out / "metrics.csv")
+    assert [r["update"] for r in rows] == ["1", "2"]
+    assert {k.split("/")[1] for k in rows[0] if k.startswith("losses/")} == agents
+    assert "charts/success_rate" in rows[0] and "charts/mission_time_s" in rows[0]
+    assert (out / "checkpoint.pt").is_file() and (out / "config.yaml").is_file()
+    assert any((out / "tb").iterdir())
+    payload = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert set(payload["agents"]) == agents
+    if flags == ["--agents", "2"]:
+        png = tmp_path / "traj.png"
+        proc = run_cli("evaluate", str(out), "--episodes", "4", "--deterministic", "--render", str(png))
+        assert proc.returncode == 0, proc.stderr
+        assert "greedy" in proc.stdout and png.stat().st_size > 0
+        report = json.loads((out / "evaluation.json").read_text())
+        for who in ("policy", "greedy"):
+            summary = report[who]
+            assert summary["episodes"] == 4
+            assert {"mean", "median", "ci95"} <= set(summary["mission_time_s"])
+            assert {"success_rate", "eta", "quality", "energy_j"} <= set(summary)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    common = [*TINY, "--set", "train.anneal_lr=false", "--set", "train.checkpoint_every=1", "--seed", "5"]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "uav_marl.cli", "train", *common, "--steps", "10000000",
+                             "--out", str(killed)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if (killed / "checkpoint.pt").exists() and (killed / "metrics.csv").exists() \
+                    and len(read_rows(killed / "metrics.csv")) >= 3:
+                break
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    done = int(torch.load(killed / "checkpoint.pt", weights_only=True)["loop"]["update"])
+    assert done >= 1
+    budget = str((done + 3) * 32)  # three more updates of 4 copies x 8 slots
+    proc = run_cli("train", "--resume", "--out", str(killed), "--steps", budget)
+    assert proc.returncode == 0, proc.stderr
+    whole = tmp_path / "whole"
+    proc = run_cli("train", *common, "--steps", budget, "--out", str(whole))
+    assert proc.returncode == 0, proc.stderr
+    assert (killed / "episodes.csv").read_text() == (whole / "episodes.csv").read_text()
+    keep = ("update", "global_step", "episodes", "charts/mission_time_s", "losses/continuous_agent/value_loss")
+    assert [[r[k] for k in keep] for r in read_rows(killed / "metrics.csv")] == \
+        [[r[k] for k in keep] for r in read_rows(whole / "metrics.csv")]
+
+
+def _no_traceback(err: str) -> None:
+    assert "Traceback" not in err and "torch/" not in err
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_corrupt_checkpoint_gives_a_clear_error(tmp_path, capsys, damage):
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+    from uav_marl.config import EnvConfig
+    train(TrainConfig(num_envs=2, rollout_steps=4, steps=8, episodes=None, hidden_sizes=(8,)),
+          EnvConfig(ref_gain_db=-30.0), out_dir=tmp_path)
+    ckpt = tmp_path / "checkpoint.pt"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(b"\x00not a checkpoint" * 10 if damage == "garbage" else data[: len(data) // 2])
+    assert uav_main(["evaluate", str(tmp_path), "--episodes", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint error: cannot read checkpoint" in err and "corrupt" in err
+    _no_traceback(err)
+    assert uav_main(["train", "--resume", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read checkpoint" in err
+    _no_traceback(err)
+
+
+def test_incompatible_checkpoint_gives_a_clear_error(tmp_path, capsys):
+    ckpt = tmp_path / "checkpoint.pt"
+    torch.save({"format": "something-else", "weights": torch.zeros(2)}, ckpt)
+    assert uav_main(["evaluate", str(ckpt)]) == 2
+    err = capsys.readouterr().err
+    assert "not a uav-marl native checkpoint" in err
+    _no_traceback(err)
+    assert uav_main(["evaluate", str(tmp_path / "missing")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content, message", [
+    ("lr: 0.1\n", "unknown TrainConfig key(s): lr"),
+    ("gamma: 1.5\n", "gamma: 1.5 is out of range"),
+    ("hidden_sizes: 64\n", "hidden_sizes: expected a list"),
+    ("env:\n  num_user: 3\n", "unknown EnvConfig key(s): num_user"),
+    ("layout: quad\n", "layout: 'quad' is not allowed"),
+    ("[1, 2]\n", "must hold a mapping"),
+])
+def test_bad_config_gives_a_clear_error(tmp_path, capsys, content, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(content)
+    assert uav_main(["train", "--config", str(path), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("config error:") and message in err
+    _no_traceback(err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_bad_set_and_conflicting_flags(tmp_path, capsys):
+    assert uav_main(["train", "--set", "train.num_envs=0", "--out", str(tmp_path / "a")]) == 2
+    assert "num_envs: 0 is out of range" in capsys.readouterr().err
+    assert uav_main(["train", "--set", "num_channel=2", "--out", str(tmp_path / "b")]) == 2
+    assert "unknown EnvConfig key(s): num_channel" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        uav_main(["train", "--agents", "3", "--power", "equal"])
+    assert "Equal Power has 2 agents" in capsys.readouterr().err

@@ -1,0 +1,124 @@
+"""The shared rollout loop: seeding, bootstrapping data flow, custom learners, resume equivalence."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from trainers.checkpoint import CheckpointError, load_checkpoint
+from trainers.config import TrainConfig
+from trainers.loop import load_learners, train
+from trainers.ppo import PPOLearner
+from uav_marl.config import EnvConfig
+from uav_marl.evaluation import run_episodes
+
+EASY = EnvConfig(ref_gain_db=-30.0)  # configs/easy.yaml: missions take a few slots
+
+
+def tiny(**changes) -> TrainConfig:
+    values = dict(num_envs=4, rollout_steps=16, steps=4 * 64, episodes=None, hidden_sizes=(16,),
+                  update_epochs=2, num_minibatches=2, checkpoint_every=1)
+    values.update(changes)
+    return TrainConfig(**values)
+
+
+def assert_same_learners(a, b):
+    for agent in a:
+        sa, sb = a[agent].state_dict(), b[agent].state_dict()
+        for net in ("actor", "critic"):
+            for key in sa[net]:
+                assert torch.equal(sa[net][key], sb[net][key]), (agent, net, key)
+
+
+def test_same_seed_same_curve_and_other_seed_differs():
+    first = train(tiny(seed=3), EASY)
+    second = train(tiny(seed=3), EASY)
+    other = train(tiny(seed=4), EASY)
+    assert first.history["mission_time_s"].size > 0
+    assert np.array_equal(first.history["mission_time_s"], second.history["mission_time_s"])
+    assert np.array_equal(first.history["return/channel_agent"], second.history["return/channel_agent"])
+    assert_same_learners(first.learners, second.learners)
+    assert not np.array_equal(first.history["return/continuous_agent"], other.history["return/continuous_agent"])
+
+
+def test_budget_by_episodes_stops_after_the_update_reaching_it():
+    result = train(tiny(steps=None, episodes=10), EASY)
+    assert 10 <= result.history["episode"].size
+    assert len(result.updates) == int(np.ceil(result.global_step / 64))
+    assert result.updates[-2]["episodes"] < 10 <= result.updates[-1]["episodes"]
+
+
+class RecordingLearner(PPOLearner):
+    """A PPOLearner that records what the loop hands to observe()."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.calls = []
+
+    def observe(self, reward, terminated, truncated, final_obs=None):
+        self.calls.append((np.array(truncated), np.array(terminated),
+                           None if final_obs is None else np.array(final_obs)))
+        super().observe(reward, terminated, truncated, final_obs)
+
+
+def test_truncated_copies_reach_the_learner_with_their_final_obs():
+    # T_max = 3 slots at the default (weak) channel: every copy is truncated at slot 3.
+    env = EnvConfig(max_time_s=3.0)
+    cfg = tiny(steps=16 * 4, rollout_steps=16)
+    from uav_marl.vector import UAVSemComVector
+    probe = UAVSemComVector(1, "hybrid", env)
+    recorder = RecordingLearner(probe.observation_space("channel_agent"), probe.action_space("channel_agent"), cfg)
+    result = train(cfg, env, learners={"channel_agent": recorder})
+    assert result.learners["channel_agent"] is recorder
+    truncations = [c for c in recorder.calls if c[0].any()]
+    assert len(truncations) == 5  # slots 3, 6, 9, 12, 15
+    for truncated, terminated, final_obs in truncations:
+        assert truncated.all() and not terminated.any()
+        assert final_obs is not None and final_obs.shape == (4, probe.observation_space("channel_agent").shape[0])
+        # the final observation still shows the data left; the new episode's starts at 100%
+        assert np.all(final_obs[:, :5].sum(axis=1) < 5.0)
+    assert np.all(result.history["mission_time_s"] == 3.0) and not result.history["success"].any()
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    whole = train(tiny(), EASY, out_dir=tmp_path / "whole")
+    part = tmp_path / "part"
+    first = train(tiny(), EASY, out_dir=part, stop_after_updates=2)
+    assert len(first.updates) == 2
+    assert int(load_checkpoint(part)["loop"]["update"]) == 2
+    # rows written after the checkpoint (as by a run killed later) are dropped on resume
+    with open(part / "episodes.csv", "a") as fh:
+        fh.write("999,999,1.0,True,0,0\n")
+    resumed = train(tiny(), EASY, out_dir=part, resume=True)
+    assert np.array_equal(whole.history["mission_time_s"], resumed.history["mission_time_s"])
+    assert np.array_equal(whole.history["return/continuous_agent"], resumed.history["return/continuous_agent"])
+    assert_same_learners(whole.learners, resumed.learners)
+    assert (tmp_path / "whole" / "episodes.csv").read_text() == (part / "episodes.csv").read_text()
+
+    def curve(path):
+        with open(path / "metrics.csv") as fh:
+            return [(r["update"], r["episodes"], r["charts/mission_time_s"], r["losses/channel_agent/value_loss"])
+                    for r in csv.DictReader(fh)]
+    assert curve(tmp_path / "whole") == curve(part)
+
+
+def test_resume_with_another_config_is_refused(tmp_path):
+    train(tiny(), EASY, out_dir=tmp_path, stop_after_updates=1)
+    with pytest.raises(CheckpointError, match="different configuration.*gamma"):
+        train(tiny(gamma=0.5), EASY, out_dir=tmp_path, resume=True)
+    with pytest.raises(CheckpointError, match="env.num_users"):
+        train(tiny(), EASY.replace(num_users=4), out_dir=tmp_path, resume=True)
+
+
+def test_policy_plugs_into_run_episodes_and_checkpoint_reloads(tmp_path):
+    result = train(tiny(layout="triple"), EASY, out_dir=tmp_path)
+    stats = run_episodes(result.policy(deterministic=True), EASY, "triple", episodes=3, seed=0)
+    learners, train_config, env_config = load_learners(tmp_path)
+    again = run_episodes(result.policy(deterministic=True).__class__ and
+                         __import__("trainers.loop", fromlist=["make_policy"]).make_policy(learners), env_config,
+                         train_config.layout, episodes=3, seed=0)
+    assert np.array_equal(stats["mission_time_s"], again["mission_time_s"])
+    assert set(learners) == {"channel_agent", "continuous_agent", "power_agent"}

@@ -1,0 +1,172 @@
+"""PPO pieces against hand computation: distributions, GAE, truncation bootstrapping, learner API."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from trainers.config import TrainConfig
+from trainers.ppo import (
+    Actor,
+    CategoricalDist,
+    DiagGaussianDist,
+    PPOLearner,
+    RaggedCategoricalDist,
+    compute_gae,
+)
+
+LN2, LN3 = math.log(2.0), math.log(3.0)
+
+
+def test_categorical_log_prob_and_entropy_by_hand():
+    # logits (0, ln 2) -> probabilities (1/3, 2/3)
+    dist = CategoricalDist(torch.tensor([[[0.0, LN2]]]))
+    assert dist.log_prob(torch.tensor([[1]])).item() == pytest.approx(math.log(2 / 3))
+    assert dist.log_prob(torch.tensor([[0]])).item() == pytest.approx(math.log(1 / 3))
+    entropy = -(1 / 3 * math.log(1 / 3) + 2 / 3 * math.log(2 / 3))
+    assert dist.entropy().item() == pytest.approx(entropy)
+    assert dist.mode().tolist() == [[1]]
+
+
+def test_factorised_categorical_sums_over_users():
+    # user 1: uniform over 3; user 2: (1/3, 2/3, 0) (a very negative logit)
+    logits = torch.tensor([[[0.0, 0.0, 0.0], [0.0, LN2, -1e9]]])
+    dist = CategoricalDist(logits)
+    action = torch.tensor([[2, 1]])
+    assert dist.log_prob(action).item() == pytest.approx(math.log(1 / 3) + math.log(2 / 3))
+    entropy = LN3 + -(1 / 3 * math.log(1 / 3) + 2 / 3 * math.log(2 / 3))
+    assert dist.entropy().item() == pytest.approx(entropy, abs=1e-6)
+    # the same through torch.distributions, factor by factor
+    ref = torch.distributions.Categorical(logits=logits[0])
+    assert dist.log_prob(action).item() == pytest.approx(ref.log_prob(action[0]).sum().item())
+
+
+def test_ragged_categorical_matches_independent_factors():
+    logits = torch.tensor([[0.0, LN2, 0.0, 0.0, 0.0]])  # sizes 2 and 3
+    dist = RaggedCategoricalDist(logits, [2, 3])
+    action = torch.tensor([[0, 2]])
+    assert dist.log_prob(action).item() == pytest.approx(math.log(1 / 3) + math.log(1 / 3))
+    assert dist.entropy().item() == pytest.approx(-(1 / 3 * math.log(1 / 3) + 2 / 3 * math.log(2 / 3)) + LN3)
+    sample = dist.sample(torch.Generator().manual_seed(0))
+    assert sample.shape == (1, 2) and 0 <= sample[0, 0] < 2 and 0 <= sample[0, 1] < 3
+
+
+def test_diagonal_gaussian_by_hand():
+    mean = torch.tensor([[0.5, -1.0]])
+    log_std = torch.tensor([LN2, 0.0])
+    dist = DiagGaussianDist(mean, log_std)
+    x = torch.tensor([[1.5, 0.0]])
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    expected = (-(1.0**2) / (2 * 4.0) - LN2 - half_log_2pi) + (-(1.0**2) / 2 - half_log_2pi)
+    assert dist.log_prob(x).item() == pytest.approx(expected)
+    assert dist.entropy().item() == pytest.approx(2 * (0.5 + half_log_2pi) + LN2)
+    ref = torch.distributions.Normal(mean, log_std.exp())
+    assert dist.log_prob(x).item() == pytest.approx(ref.log_prob(x).sum().item())
+    assert dist.entropy().item() == pytest.approx(ref.entropy().sum().item())
+
+
+@pytest.mark.parametrize("space, kind", [
+    (spaces.Discrete(7), "categorical"),
+    (spaces.MultiDiscrete([4, 4, 4]), "categorical"),
+    (spaces.MultiDiscrete([2, 3]), "ragged"),
+    (spaces.Box(-1, 1, (3,), np.float32), "gaussian"),
+])
+def test_heads_follow_the_action_space(space, kind):
+    actor = Actor(5, space, TrainConfig())
+    assert actor.kind == kind
+    dist = actor(torch.zeros(4, 5))
+    action = dist.sample(torch.Generator().manual_seed(1))
+    assert dist.log_prob(action).shape == (4,)
+    assert dist.entropy().shape == (4,)
+
+
+def test_state_dependent_std_is_a_head():
+    cfg = TrainConfig(state_dependent_std=True, log_std_init=-1.0)
+    actor = Actor(5, spaces.Box(-1, 1, (3,), np.float32), cfg)
+    assert not hasattr(actor, "log_std")
+    dist = actor(torch.randn(4, 5))
+    assert dist.log_std.shape == (4, 3)
+    assert torch.allclose(dist.log_std, torch.full((4, 3), -1.0), atol=0.1)
+
+
+def test_gae_hand_worked_example():
+    # T = 3, one copy; gamma 0.9, lambda 0.8; the episode ends at t = 1.
+    rewards = torch.tensor([[1.0], [2.0], [3.0]])
+    values = torch.tensor([[0.5], [1.0], [1.5]])
+    dones = torch.tensor([[0.0], [1.0], [0.0]])
+    adv, ret = compute_gae(rewards, values, dones, torch.tensor([2.0]), 0.9, 0.8)
+    # t=2: 3 + 0.9*2 - 1.5 = 3.3;  t=1: 2 - 1 = 1 (no bootstrap);  t=0: 1 + 0.9*1 - 0.5 + 0.72*1 = 2.12
+    assert adv[:, 0].tolist() == pytest.approx([2.12, 1.0, 3.3])
+    assert ret[:, 0].tolist() == pytest.approx([2.62, 2.0, 4.8])
+
+
+def test_gae_lambda_one_is_discounted_return_minus_value():
+    rewards = torch.tensor([[1.0], [1.0], [1.0]])
+    values = torch.tensor([[0.3], [0.2], [0.1]])
+    adv, ret = compute_gae(rewards, values, torch.zeros(3, 1), torch.tensor([10.0]), 0.5, 1.0)
+    assert ret[0, 0].item() == pytest.approx(1 + 0.5 + 0.25 + 0.125 * 10)
+
+
+def _learner(space: spaces.Space, **cfg) -> PPOLearner:
+    torch.manual_seed(0)
+    obs_space = spaces.Box(-1, 1, (3,), np.float32)
+    return PPOLearner(obs_space, space, TrainConfig(num_envs=2, rollout_steps=2, num_minibatches=1, **cfg), seed=3)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    learner = _learner(spaces.Discrete(3), gamma=0.9, reward_scale=0.5)
+    obs = np.zeros((2, 3), np.float32)
+    learner.act(obs)
+    final_obs = np.array([[0.1, 0.2, 0.3], [0.9, 0.9, 0.9]], np.float32)
+    # copy 0 hits T_max (truncated), copy 1 completes its mission (terminated)
+    learner.observe(np.array([-1.0, -1.0]), np.array([False, True]), np.array([True, False]), final_obs)
+    v_final = learner.value(final_obs[:1])[0]
+    assert learner._rewards[0][0].item() == pytest.approx(0.5 * -1.0 + 0.9 * v_final, rel=1e-6)
+    assert learner._rewards[0][1].item() == pytest.approx(-0.5)
+    assert learner._dones[0].tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="final_obs"):
+        learner.act(obs)
+        learner.observe(np.zeros(2), np.zeros(2, bool), np.array([True, False]), None)
+
+
+def test_box_actions_are_clipped_for_the_env_but_learned_unclipped():
+    learner = _learner(spaces.Box(-1, 1, (4,), np.float32), log_std_init=1.5)
+    env_action = learner.act(np.zeros((2, 3), np.float32))
+    raw = learner._actions[0]
+    assert env_action.min() >= -1.0 and env_action.max() <= 1.0
+    assert raw.abs().max() > 1.0  # std e^1.5 ~ 4.5: some samples fall outside the box
+    dist = learner.actor(torch.zeros(2, 3))
+    assert torch.allclose(learner._logp[0], dist.log_prob(raw))
+
+
+def test_update_state_dict_round_trip():
+    space = spaces.MultiDiscrete([3, 3])
+    learner = _learner(space)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        action = learner.act(rng.uniform(-1, 1, (2, 3)).astype(np.float32))
+        assert action.shape == (2, 2) and action.dtype == np.int64
+        learner.observe(rng.normal(size=2), np.zeros(2, bool), np.zeros(2, bool))
+    metrics = learner.update(np.zeros((2, 3), np.float32), progress=0.5)
+    assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac"} <= set(metrics)
+    assert metrics["learning_rate"] == pytest.approx(TrainConfig().learning_rate * 0.5)
+    state = learner.state_dict()
+    other = _learner(space)
+    other.load_state_dict(state)
+    obs = rng.uniform(-1, 1, (5, 3)).astype(np.float32)
+    assert np.array_equal(other.predict(obs), learner.predict(obs))
+    assert torch.equal(other.generator.get_state(), learner.generator.get_state())
+
+
+def test_predict_has_no_side_effects():
+    learner = _learner(spaces.Box(-1, 1, (2,), np.float32))
+    before = learner.generator.get_state()
+    obs = np.zeros((2, 3), np.float32)
+    first = learner.predict(obs, deterministic=True)
+    learner.predict(obs, deterministic=False, generator=torch.Generator().manual_seed(0))
+    assert np.array_equal(first, learner.predict(obs, deterministic=True))
+    assert torch.equal(before, learner.generator.get_state()) and not learner._obs

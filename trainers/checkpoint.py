@@ -1,0 +1,125 @@
+"""Checkpoints of native training runs: written atomically, read with ``weights_only=True``.
+
+A run directory holds ``checkpoint.pt`` (the latest), ``config.yaml``, ``metrics.csv``,
+``episodes.csv`` and TensorBoard event files under ``tb/``. A checkpoint is a dict::
+
+    {"format": FORMAT, "version": VERSION, "train_config": {...}, "env_config": {...},
+     "agents": [...], "learners": {agent: learner.state_dict()}, "loop": {...}, "env": {...},
+     "torch_rng": ByteTensor}
+
+numpy arrays are stored as tensors (tagged), because the safe unpickler only rebuilds tensors and
+plain Python containers. Any failure to read or fit a checkpoint is a :class:`CheckpointError` with a
+one-line message.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "uav-marl-native"
+VERSION = 1
+CHECKPOINT_NAME = "checkpoint.pt"
+_NDARRAY = "__ndarray__"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt, of another format or does not fit the configuration."""
+
+
+def to_storable(obj: Any) -> Any:
+    """Replace numpy arrays and scalars (recursively) by tensors and Python numbers."""
+    if isinstance(obj, np.ndarray):
+        return {_NDARRAY: torch.from_numpy(np.ascontiguousarray(obj).copy())}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: to_storable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_storable(v) for v in obj]
+    return obj
+
+
+def from_storable(obj: Any) -> Any:
+    """Inverse of :func:`to_storable`."""
+    if isinstance(obj, dict):
+        if set(obj) == {_NDARRAY}:
+            return obj[_NDARRAY].numpy().copy()
+        return {k: from_storable(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [from_storable(v) for v in obj]
+    return obj
+
+
+def atomic_save(payload: dict[str, Any], path: Path) -> None:
+    """torch.save into a temporary file in the same directory, fsync, then os.replace: a reader (or
+    a run killed mid-write) sees either the old checkpoint or the new one, never half of one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(payload, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def find_checkpoint(path: str | Path) -> Path | None:
+    """The checkpoint file of a run directory or the file itself; None if there is none."""
+    path = Path(path)
+    if path.is_dir():
+        candidate = path / CHECKPOINT_NAME
+        return candidate if candidate.is_file() else None
+    return path if path.is_file() else None
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read and check a native checkpoint; CheckpointError (one line, no torch traceback) otherwise."""
+    path = Path(path)
+    file = find_checkpoint(path)
+    if file is None:
+        raise CheckpointError(f"no checkpoint at {path} (expected a run directory holding {CHECKPOINT_NAME} "
+                              f"or a checkpoint file)")
+    try:
+        payload = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"cannot read checkpoint {file}: it is corrupt, truncated or not a uav-marl "
+                              f"checkpoint ({type(err).__name__}: {reason[:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{file} is not a uav-marl native checkpoint (format {FORMAT!r} expected)")
+    if payload.get("version") != VERSION:
+        raise CheckpointError(f"{file} has checkpoint version {payload.get('version')!r}; this uav-marl reads "
+                              f"version {VERSION}")
+    missing = [k for k in ("train_config", "env_config", "agents", "learners", "loop") if k not in payload]
+    if missing:
+        raise CheckpointError(f"{file} is incomplete: missing {', '.join(missing)}")
+    payload["path"] = str(file)
+    return payload
+
+
+def is_native_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` (run directory or file) holds a readable native checkpoint."""
+    try:
+        load_checkpoint(path)
+    except CheckpointError:
+        return False
+    return True

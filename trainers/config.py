@@ -1,0 +1,142 @@
+"""Training hyperparameters: the :class:`TrainConfig` schema lives here, the values in YAML
+(``configs/train/{hybrid,triple,ep}.yaml``).
+
+The schema machinery is :mod:`uav_marl.config`'s (``spec`` fields with a doc and an allowed range,
+unknown keys are errors). A train YAML file holds TrainConfig keys and, optionally, an ``env``
+entry: either a mapping of :class:`~uav_marl.config.EnvConfig` fields or the path of an EnvConfig
+YAML file (relative to the train file).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from uav_marl.config import (
+    ConfigError,
+    EnvConfig,
+    as_dict,
+    from_mapping,
+    load_yaml,
+    validate,
+)
+from uav_marl.config import field_docs as _field_docs
+from uav_marl.config import spec as _spec
+
+LAYOUT_CHOICES = ("hybrid", "ep", "triple")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters of the shared rollout loop and of every agent's PPO learner.
+
+    The defaults are the tuned values for ``uav-marl train --agents 2`` at the default EnvConfig
+    (they are repeated, with comments, in ``configs/train/hybrid.yaml``). Triple PPO and Equal Power
+    use the same values, changing only ``layout``. "Env step" means one slot of one copy: an update
+    consumes ``num_envs * rollout_steps`` env steps per agent.
+    """
+
+    # What to train -----------------------------------------------------------------------------
+    layout: str = _spec("hybrid", "agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), "
+                        "'triple' (Triple PPO, adds power_agent)", choices=LAYOUT_CHOICES)
+    seed: int = _spec(0, "one seed for torch (network init, sampling, minibatches) and the env copies", low=0)
+
+    # Budget: exactly one of episodes / steps ---------------------------------------------------
+    episodes: int | None = _spec(20000, "budget in finished episodes (the paper trains 5000); training stops "
+                                 "after the update in which it is reached; None to budget by steps", low=1)
+    steps: int | None = _spec(None, "budget in env steps (slots summed over copies), rounded up to whole "
+                              "updates; used when episodes is None", low=1)
+
+    # Rollout -----------------------------------------------------------------------------------
+    num_envs: int = _spec(32, "B, copies of the system stepped together", low=1, high=4096)
+    rollout_steps: int = _spec(64, "slots per copy collected between two updates", low=1, high=100000)
+
+    # PPO ---------------------------------------------------------------------------------------
+    gamma: float = _spec(0.99, "discount factor per slot", low=0, high=1)
+    gae_lambda: float = _spec(0.95, "GAE lambda (0 = one-step TD, 1 = Monte Carlo)", low=0, high=1)
+    learning_rate: float = _spec(3e-4, "Adam step size of actor and critic", low=0, low_open=True, high=1)
+    anneal_lr: bool = _spec(True, "decay the learning rate linearly to 0 over the budget")
+    adam_eps: float = _spec(1e-5, "Adam epsilon", low=0, low_open=True)
+    update_epochs: int = _spec(4, "passes over each rollout per update", low=1, high=1000)
+    num_minibatches: int = _spec(4, "minibatches per epoch (the rollout is split evenly)", low=1)
+    clip_coef: float = _spec(0.2, "PPO ratio clip epsilon", low=0, low_open=True)
+    clip_vloss: bool = _spec(False, "clip the value update around the rollout's values (CleanRL option)")
+    ent_coef: float = _spec(0.0, "entropy bonus coefficient, for every agent", low=0)
+    vf_coef: float = _spec(0.5, "value loss coefficient", low=0)
+    max_grad_norm: float = _spec(0.5, "clip the global gradient norm of each loss (actor and critic together)",
+                                 low=0, low_open=True)
+    norm_adv: bool = _spec(True, "normalise advantages per minibatch (zero mean, unit std)")
+    target_kl: float | None = _spec(None, "stop an update's epochs early when the approximate KL exceeds "
+                                    "this; None never stops", low=0, low_open=True)
+    reward_scale: float = _spec(0.1, "rewards are multiplied by this before learning (returns of ~-40..-200 "
+                                "become ~-4..-20); logs keep the env's units", low=0, low_open=True)
+
+    # Networks ----------------------------------------------------------------------------------
+    hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP", low=1)
+    activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
+    log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=-20, high=2)
+    state_dependent_std: bool = _spec(False, "Gaussian log-std from a head on the actor features instead of "
+                                      "a free parameter per dimension")
+
+    # Bookkeeping -------------------------------------------------------------------------------
+    checkpoint_every: int = _spec(25, "updates between two checkpoints (one is always written at the end)",
+                                  low=1)
+    torch_threads: int = _spec(1, "torch intra-op threads (small MLPs: 1 is fastest on 2 cores)", low=1, high=256)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.episodes is None and self.steps is None:
+            raise ConfigError("episodes/steps: give one budget (both are None)")
+        if self.episodes is not None and self.steps is not None:
+            raise ConfigError("episodes/steps: give one budget, not both (set the other to null)")
+        if not self.hidden_sizes:
+            raise ConfigError("hidden_sizes: give at least one hidden layer")
+        if self.num_minibatches > self.num_envs * self.rollout_steps:
+            raise ConfigError(f"num_minibatches: {self.num_minibatches} exceeds the rollout size "
+                              f"num_envs * rollout_steps = {self.num_envs * self.rollout_steps}")
+
+    @property
+    def batch_size(self) -> int:
+        """Env steps per agent per update (num_envs * rollout_steps)."""
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A validated copy with some fields changed; unknown names raise ConfigError."""
+        return from_mapping(TrainConfig, as_dict(self), **changes)
+
+
+def field_docs() -> list[tuple[str, Any, str, str]]:
+    """(name, default, doc, allowed range) of every TrainConfig field (for the README table)."""
+    return _field_docs(TrainConfig)
+
+
+def load_train_yaml(path: str | Path) -> tuple[dict, dict]:
+    """Read a train YAML file: (TrainConfig values, EnvConfig values from its optional ``env`` entry)."""
+    path = Path(path)
+    values = load_yaml(path)
+    env = values.pop("env", None)
+    if env is None:
+        env_values: dict = {}
+    elif isinstance(env, str):
+        env_path = Path(env) if Path(env).is_absolute() else path.parent / env
+        env_values = load_yaml(env_path)
+    elif isinstance(env, dict):
+        env_values = dict(env)
+    else:
+        raise ConfigError(f"config file {path}: 'env' must be a mapping of EnvConfig fields or a file path")
+    return values, env_values
+
+
+def build_configs(train_values: dict | None = None, env_values: dict | None = None) -> tuple[TrainConfig,
+                                                                                             EnvConfig]:
+    """Validated (TrainConfig, EnvConfig) from plain mappings; unknown keys are ConfigErrors."""
+    train_values = dict(train_values or {})
+    # A budget given one way switches the other off, so `steps: 1000` alone is enough.
+    if "steps" in train_values and train_values["steps"] is not None and "episodes" not in train_values:
+        train_values["episodes"] = None
+    return from_mapping(TrainConfig, train_values), from_mapping(EnvConfig, env_values or {})

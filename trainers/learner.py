@@ -1,0 +1,51 @@
+"""The interface between the shared rollout loop (:mod:`trainers.loop`) and one agent's learner.
+
+The loop owns the batched simulator and calls, for every agent, once per slot::
+
+    env_action = learner.act(obs)                    # (B, obs) -> (B, ...) action
+    learner.observe(reward, terminated, truncated, final_obs)   # (B,) arrays; final_obs (B, obs) or None
+
+and, every ``rollout_steps`` slots::
+
+    metrics = learner.update(next_obs, progress)     # {name: float}, logged as losses/<agent>/<name>
+
+``final_obs`` holds each copy's last observation where it finished this slot (the simulator
+autoresets, so ``obs`` of the next ``act`` is already the new episode's first one); it is None when
+no copy finished. ``truncated`` copies hit T_max (bootstrap from ``final_obs`` if your method
+bootstraps), ``terminated`` ones completed the mission. ``progress`` in [0, 1] is the fraction of the
+budget spent. ``predict(obs, deterministic, generator)`` is used for evaluation and must not change
+the learner. ``state_dict()`` / ``load_state_dict()`` are called between updates for checkpoints and
+must hold only tensors, numbers, strings and (nested) lists/dicts of those, as ``torch.load(...,
+weights_only=True)`` reads them back.
+
+Any object with these methods can replace one agent's :class:`~trainers.ppo.PPOLearner`::
+
+    from trainers.loop import train
+    result = train(train_config, env_config, learners={"channel_agent": MyDQN(...)})
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class Learner(Protocol):
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Exploratory actions for (B, obs) observations, remembered for the next update."""
+
+    def observe(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                final_obs: np.ndarray | None) -> None:
+        """Outcome of the last ``act``: (B,) rewards and episode ends."""
+
+    def update(self, next_obs: np.ndarray, progress: float) -> dict[str, float]:
+        """Learn from what was collected since the last update; return scalar metrics."""
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True, generator: Any = None) -> np.ndarray:
+        """Actions for evaluation, without side effects."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
