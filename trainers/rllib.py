@@ -285,7 +285,8 @@ def init_ray(address: str | None = None, *, num_cpus: int | None = None, ship_pa
             import trainers
             import uav_marl
 
-            runtime_env = {"py_modules": [os.path.dirname(uav_marl.__file__), os.path.dirname(trainers.__file__)]}
+            # __path__, not __file__: an editable install may expose trainers as a namespace package.
+            runtime_env = {"py_modules": [next(iter(uav_marl.__path__)), next(iter(trainers.__path__))]}
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, logging_level="warning")
     return ray
 
