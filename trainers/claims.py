@@ -192,8 +192,10 @@ def training_claims(experiment: ex.Experiment, runs: dict, out_root: Path) -> li
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    if x.size < 3 or np.ptp(y) == 0:
-        return math.nan if x.size < 3 else 0.0
+    if x.size < 3:
+        return math.nan
+    if np.ptp(y) <= 1e-9 * max(1.0, float(np.max(np.abs(y)))):
+        return 0.0  # constant up to rounding: no trend
     rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
     return float(np.corrcoef(rx, ry)[0, 1])
 

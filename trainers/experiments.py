@@ -35,7 +35,9 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
@@ -579,7 +581,12 @@ def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any
                 error = future.exception()
                 finished(futures[future], None if error else future.result(), error)
     except BaseException:
+        # Interrupted: drop queued jobs and stop running ones (their trainer checkpoints stay, so
+        # they resume next time); finished rows are already on disk.
+        processes = list((getattr(executor, "_processes", None) or {}).values())
         executor.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
         raise
     executor.shutdown(wait=True)
 
@@ -837,7 +844,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate_as_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """``uav-marl experiment ...``; SIGTERM (``kill PID``) stops the sweep like Ctrl-C, workers included."""
+    if threading.current_thread() is not threading.main_thread():
+        return _main(argv)
+    previous = signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     for option in ("seeds", "episodes", "eval_episodes", "jobs"):
