@@ -5,7 +5,7 @@ figure: Fig. 5a
 title: Model scale, quality and energy vs lambda (N = 5, 100 Mb)
 kind: lambda
 sweep_field: quality_weight
-sweep_values: [0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0]
+sweep_values: [0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0]  # 0.5 is Fig. 4's N = 5 point (reused)
 sweep_label: Importance factor lambda
 methods: [hybrid, analytic]
 seeds: 3
