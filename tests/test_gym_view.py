@@ -96,3 +96,16 @@ def test_gymnasium_make():
 def test_bad_observation_mode():
     with pytest.raises(ValueError, match="observation"):
         CentralisedEnv(observation="pixels")
+
+
+def test_stable_baselines3_trains_on_the_flat_view():
+    """SB3 takes Box actions (no Dict): its own checker and a few PPO steps on flatten=True."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = CentralisedEnv("triple", flatten=True, max_time_s=20.0)
+    sb3_check_env(env, warn=True)
+    model = sb3.PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(128)
+    action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
+    assert env.action_space.contains(action)

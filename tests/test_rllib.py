@@ -126,3 +126,20 @@ def test_cli_main_trains_ep_on_the_running_instance(ray_local, tmp_path, capsys)
     assert code == 0 and ray.is_initialized()  # main leaves a Ray instance it did not start running
     assert rllib.read_checkpoint_meta(out)["layout"] == "ep"
     assert "trained ep (rllib)" in capsys.readouterr().out
+
+
+def test_cli_resume_continues_the_run(ray_local, tmp_path):
+    sets = [f"--set=train.{k}={v}" for k, v in TINY_TRAIN.items() if k != "steps"]
+    out = str(tmp_path / "run")
+    assert rllib.main(["--agents", "2", "--steps", "100", "--set", "max_time_s=20", *sets, "--out", out,
+                       "--quiet"]) == 0
+    assert rllib.main(["--out", out, "--resume", "--steps", "200", "--quiet"]) == 0
+    lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [(m["iteration"], m["env_steps"]) for m in lines] == [(1, 100), (2, 200)]
+
+
+def test_tuner_gets_the_algorithm_class(ray_local, tmp_path):
+    train_config, env_config = build_configs({**TINY_TRAIN, "steps": 100, "layout": "triple"}, TINY_ENV)
+    summary = rllib.tune_train(train_config, env_config, tmp_path, max_iterations=1)
+    assert summary["final"]["env_steps"] == 100 and rllib.is_checkpoint(tmp_path)
+    assert rllib.policy_from_checkpoint(tmp_path)[2] == "triple"

@@ -29,7 +29,9 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import json
+import logging
 import os
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -339,7 +341,7 @@ def _checkpoint_dir(path: str | Path) -> Path | None:
     path = Path(path)
     for candidate in (path, path / CHECKPOINT_DIR):
         if (candidate / META_FILE).is_file() and (candidate / Path(*MODULES_SUBDIR)).is_dir():
-            return candidate
+            return candidate.resolve()  # RLlib reads checkpoints through pyarrow, which needs absolute paths
     return None
 
 
@@ -376,8 +378,15 @@ def policy_from_checkpoint(path: str | Path, deterministic: bool = False, seed: 
     meta = read_checkpoint_meta(path)
     env_config = from_mapping(EnvConfig, meta["env_config"])
     layout = meta["layout"]
-    modules = {agent: RLModule.from_checkpoint(str(ckpt.joinpath(*MODULES_SUBDIR, agent)))
-               for agent in LAYOUTS[layout]}
+    # RLlib's own from_checkpoint logs a deprecation warning about its internal RLModuleConfig.
+    rl_module_logger = logging.getLogger("ray.rllib.core.rl_module.rl_module")
+    level = rl_module_logger.level
+    rl_module_logger.setLevel(logging.ERROR)
+    try:
+        modules = {agent: RLModule.from_checkpoint(str(ckpt.joinpath(*MODULES_SUBDIR, agent)))
+                   for agent in LAYOUTS[layout]}
+    finally:
+        rl_module_logger.setLevel(level)
     for module in modules.values():
         module.eval()
     dists = {agent: module.get_inference_action_dist_cls() for agent, module in modules.items()}
@@ -555,7 +564,7 @@ def train(train_config: TrainConfig, env_config: EnvConfig, out: str | Path, *, 
     build_s = time.perf_counter() - started
     if restore:
         ckpt = _checkpoint_dir(restore)
-        algo.restore_from_path(str(ckpt if ckpt is not None else Path(restore).resolve()))
+        algo.restore_from_path(str((ckpt if ckpt is not None else Path(restore)).resolve()))
     metrics_path = out / "metrics.jsonl"
     history: list[dict] = []
     iteration = 0
@@ -615,15 +624,22 @@ def tune_train(train_config: TrainConfig, env_config: EnvConfig, out: str | Path
             checkpoint_config=tune.CheckpointConfig(checkpoint_at_end=True, num_to_keep=1),
         ),
     )
+    started = time.perf_counter()
     result = tuner.fit().get_best_result()
+    wall = time.perf_counter() - started
     if result.error:
         raise RuntimeError(f"tune trial failed: {result.error}")
-    ckpt = Path(result.checkpoint.path)
+    # The trial's checkpoint becomes the run folder's, so `uav-marl evaluate OUT` finds it.
+    ckpt = out / CHECKPOINT_DIR
+    if ckpt.exists():
+        shutil.rmtree(ckpt)
+    shutil.copytree(result.checkpoint.path, ckpt)
     meta = {"backend": "rllib", "layout": train_config.layout, "agents": list(LAYOUTS[train_config.layout]),
-            "env_config": as_dict(env_config), "train_config": as_dict(train_config)}
+            "env_config": as_dict(env_config), "train_config": as_dict(train_config),
+            "tune_checkpoint": str(result.checkpoint.path)}
     (ckpt / META_FILE).write_text(json.dumps(meta, indent=2))
     summary = {"backend": "rllib", "layout": train_config.layout, "checkpoint": str(ckpt), "tune": True,
-               "final": iteration_metrics(result.metrics)}
+               "train_wall_s": wall, "final": iteration_metrics(result.metrics)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
