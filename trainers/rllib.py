@@ -3,12 +3,13 @@
 ``uav-marl train --backend rllib ...`` calls :func:`main` with the remaining arguments; it can also
 be run as ``python -m trainers.rllib``. Everything the native trainer is configured with applies
 here too: the same ``--config`` YAML (a train file of :class:`~trainers.config.TrainConfig` keys
-with an optional ``env`` entry, or a plain :class:`~uav_marl.config.EnvConfig` file) and the same
-``--set field=value`` overrides. The PPO hyperparameters are mapped onto RLlib's (see
+with an optional ``env`` entry; a file of :class:`~uav_marl.config.EnvConfig` fields only is also
+read), ``--env-config`` and ``--set`` overrides (``KEY=VALUE`` for EnvConfig, ``train.KEY=VALUE``
+for TrainConfig), as in :mod:`trainers.cli`. The PPO hyperparameters are mapped onto RLlib's (see
 :func:`build_algo_config`); what RLlib cannot express is listed in ``docs/interop.md``.
 
 The env reaches RLlib through its PettingZoo wrapper, ``ParallelPettingZooEnv``, registered under
-:data:`ENV_ID`. Two traps of that wrapper are handled by :class:`UAVParallelPettingZooEnv`: it
+:data:`ENV_ID`. Two traps of that wrapper are handled by our subclass of it (:func:`env_creator`): it
 builds its agent list from a set (so the order changes between processes; we take the env's own
 ``possible_agents`` and never rely on order anyway, every mapping is by agent id), and its
 ``render()`` passes an argument PettingZoo >= 1.24 no longer accepts (we render the raw env).
@@ -27,6 +28,7 @@ import Ray; only training and loading a checkpoint do.
 from __future__ import annotations
 
 import argparse
+import functools
 import ipaddress
 import json
 import logging
@@ -38,6 +40,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from trainers.config import TrainConfig, build_configs, load_train_yaml
@@ -78,7 +81,9 @@ def agent_to_module(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
 # ---------------------------------------------------------------------------------------------
 # The env as RLlib sees it
 # ---------------------------------------------------------------------------------------------
+@functools.cache
 def _parallel_pettingzoo_env_class() -> type:
+    """The wrapper class, defined on first use so that importing this module needs no Ray."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     class UAVParallelPettingZooEnv(ParallelPettingZooEnv):
@@ -97,8 +102,6 @@ def _parallel_pettingzoo_env_class() -> type:
             self.possible_agents = list(env.possible_agents)
             self.agents = list(env.agents)
             # Spaces keyed by agent id (gymnasium's Dict sorts its keys; nothing depends on order).
-            import gymnasium as gym
-
             self.observation_space = gym.spaces.Dict({a: env.observation_space(a) for a in self.possible_agents})
             self.action_space = gym.spaces.Dict({a: env.action_space(a) for a in self.possible_agents})
 
@@ -145,6 +148,7 @@ def env_context(layout: str, env_config: EnvConfig, reward_scale: float = 1.0) -
 # ---------------------------------------------------------------------------------------------
 # Metrics: mission time and success rate from the env's final infos
 # ---------------------------------------------------------------------------------------------
+@functools.cache
 def _callback_class() -> type:
     from ray.rllib.callbacks.callbacks import RLlibCallback
 
@@ -183,6 +187,17 @@ def envs_per_runner(train: TrainConfig, num_env_runners: int) -> int:
     return max(1, train.num_envs // max(1, int(num_env_runners)))
 
 
+def check_supported(train: TrainConfig) -> None:
+    """ConfigError for TrainConfig options RLlib's PPO cannot honour."""
+    unsupported = {"clip_vloss": train.clip_vloss, "target_kl": train.target_kl is not None,
+                   "norm_adv": not train.norm_adv}
+    if any(unsupported.values()):
+        names = ", ".join(k for k, bad in unsupported.items() if bad)
+        raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
+                          "has no KL early stop and always standardises advantages); use the native trainer "
+                          "or the defaults (clip_vloss false, target_kl null, norm_adv true)")
+
+
 def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runners: int = 0,
                       envs_per_env_runner: int | None = None, rollout_fragment_length: int | str = "auto",
                       total_env_steps: int | None = None) -> Any:
@@ -190,17 +205,19 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
 
     Mapping: batch (num_envs * rollout_steps) -> ``train_batch_size_per_learner``; minibatch,
     epochs, gamma, GAE lambda, clip, value and entropy coefficients, global-norm gradient clip one
-    to one; ``anneal_lr`` -> a linear lr schedule to 0 at ``total_env_steps``; ``clip_vloss``
-    false -> no value clipping; no KL penalty (the native learner has none); hidden sizes and
+    to one; ``anneal_lr`` -> a linear lr schedule to 0 at ``total_env_steps``; no value-loss
+    clipping and no KL penalty (the native defaults); hidden sizes and
     activation -> each module's ``DefaultModelConfig`` with separate actor and critic networks;
     num_envs -> env copies, split over the env runners (``envs_per_env_runner`` overrides it), so an
-    update holds num_envs * rollout_steps env steps as in the native loop.
+    update holds num_envs * rollout_steps env steps as in the native loop. ``clip_vloss: true``,
+    a ``target_kl`` and ``norm_adv: false`` have no RLlib counterpart and raise ConfigError.
     """
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
+    check_supported(train)
     register()
     if envs_per_env_runner is None:
         envs_per_env_runner = envs_per_runner(train, num_env_runners)
@@ -225,7 +242,7 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
             train_batch_size_per_learner=train.batch_size, minibatch_size=train.minibatch_size,
             num_epochs=train.update_epochs, lr=lr, gamma=train.gamma, lambda_=train.gae_lambda,
             clip_param=train.clip_coef, vf_loss_coeff=train.vf_coef, entropy_coeff=train.ent_coef,
-            vf_clip_param=1e9 if not train.clip_vloss else train.clip_coef, use_kl_loss=False, kl_coeff=0.0,
+            vf_clip_param=1e9, use_kl_loss=False, kl_coeff=0.0,
             grad_clip=train.max_grad_norm, grad_clip_by="global_norm",
         )
         .callbacks(_callback_class())
@@ -671,6 +688,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             train_config, env_config = configs_from_args(
                 args.config, args.set, env_config_path=args.env_config, layout=layout, seed=args.seed,
                 steps=args.steps, episodes=args.episodes, num_envs=args.num_envs)
+        check_supported(train_config)
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
