@@ -67,7 +67,7 @@ class RecordingLearner(PPOLearner):
 def test_truncated_copies_reach_the_learner_with_their_final_obs():
     # T_max = 3 slots at the default (weak) channel: every copy is truncated at slot 3.
     env = EnvConfig(max_time_s=3.0)
-    cfg = tiny(steps=16 * 4, rollout_steps=16)
+    cfg = tiny(steps=16 * 4, rollout_steps=16, bootstrap_truncation=True)
     from uav_marl.vector import UAVSemComVector
     probe = UAVSemComVector(1, "hybrid", env)
     recorder = RecordingLearner(probe.observation_space("channel_agent"), probe.action_space("channel_agent"), cfg)
@@ -122,3 +122,44 @@ def test_policy_plugs_into_run_episodes_and_checkpoint_reloads(tmp_path):
                          train_config.layout, episodes=3, seed=0)
     assert np.array_equal(stats["mission_time_s"], again["mission_time_s"])
     assert set(learners) == {"channel_agent", "continuous_agent", "power_agent"}
+
+
+class RoundRobinChannels:
+    """The docs/training.md example: a non-learning stand-in for the channel agent's learner."""
+
+    def __init__(self, num_users, num_channels):
+        self.n, self.m = num_users, num_channels
+
+    def act(self, obs):
+        active = obs[:, :self.n] > 0
+        rank = np.cumsum(active, axis=1) - 1
+        return np.where(active, rank % self.m + 1, 0)
+
+    def observe(self, reward, terminated, truncated, final_obs):
+        pass
+
+    def update(self, next_obs, progress):
+        return {"calls": 1.0}
+
+    def predict(self, obs, deterministic=True, generator=None):
+        return self.act(obs)
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+def test_a_custom_learner_replaces_one_agent(tmp_path):
+    from trainers.learner import Learner
+    custom = RoundRobinChannels(EASY.num_users, EASY.num_channels)
+    assert isinstance(custom, Learner)
+    result = train(tiny(), EASY, out_dir=tmp_path, learners={"channel_agent": custom})
+    assert result.learners["channel_agent"] is custom
+    assert isinstance(result.learners["continuous_agent"], PPOLearner)
+    assert result.updates[-1]["losses/channel_agent/calls"] == 1.0
+    stats = run_episodes(result.policy(), EASY, "hybrid", episodes=2, seed=0)
+    assert stats["mission_time_s"].shape == (2,)
+    with pytest.raises(ValueError, match="unknown agent"):
+        train(tiny(), EASY, learners={"power_agent": custom})

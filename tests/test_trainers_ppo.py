@@ -118,7 +118,7 @@ def _learner(space: spaces.Space, **cfg) -> PPOLearner:
 
 
 def test_truncation_bootstraps_and_termination_does_not():
-    learner = _learner(spaces.Discrete(3), gamma=0.9, reward_scale=0.5)
+    learner = _learner(spaces.Discrete(3), gamma=0.9, reward_scale=0.5, bootstrap_truncation=True)
     obs = np.zeros((2, 3), np.float32)
     learner.act(obs)
     final_obs = np.array([[0.1, 0.2, 0.3], [0.9, 0.9, 0.9]], np.float32)
@@ -170,3 +170,11 @@ def test_predict_has_no_side_effects():
     learner.predict(obs, deterministic=False, generator=torch.Generator().manual_seed(0))
     assert np.array_equal(first, learner.predict(obs, deterministic=True))
     assert torch.equal(before, learner.generator.get_state()) and not learner._obs
+
+
+def test_without_truncation_bootstrap_t_max_ends_the_task():
+    learner = _learner(spaces.Discrete(3), reward_scale=0.5, bootstrap_truncation=False)
+    learner.act(np.zeros((2, 3), np.float32))
+    learner.observe(np.array([-1.0, -2.0]), np.array([False, False]), np.array([True, False]), None)
+    assert learner._rewards[0].tolist() == [-0.5, -1.0]
+    assert learner._dones[0].tolist() == [1.0, 0.0]

@@ -43,10 +43,10 @@ class TrainConfig:
     seed: int = _spec(0, "one seed for torch (network init, sampling, minibatches) and the env copies", low=0)
 
     # Budget: exactly one of episodes / steps ---------------------------------------------------
-    episodes: int | None = _spec(20000, "budget in finished episodes (the paper trains 5000); training stops "
-                                 "after the update in which it is reached; None to budget by steps", low=1)
+    episodes: int | None = _spec(30000, "budget in finished episodes (the paper trains 5000); training stops "
+                                 "after the update in which it is reached; null to budget by steps", low=1)
     steps: int | None = _spec(None, "budget in env steps (slots summed over copies), rounded up to whole "
-                              "updates; used when episodes is None", low=1)
+                              "updates; used when episodes is null", low=1)
 
     # Rollout -----------------------------------------------------------------------------------
     num_envs: int = _spec(32, "B, copies of the system stepped together", low=1, high=4096)
@@ -68,7 +68,10 @@ class TrainConfig:
                                  low=0, low_open=True)
     norm_adv: bool = _spec(True, "normalise advantages per minibatch (zero mean, unit std)")
     target_kl: float | None = _spec(None, "stop an update's epochs early when the approximate KL exceeds "
-                                    "this; None never stops", low=0, low_open=True)
+                                    "this; null never stops", low=0, low_open=True)
+    bootstrap_truncation: bool = _spec(False, "true: a copy truncated at T_max bootstraps r + gamma V(final_obs); "
+                                       "false (default): T_max ends the task, as its fail_penalty says (see "
+                                       "docs/training.md: bootstrapping there traps the learners)")
     reward_scale: float = _spec(0.1, "rewards are multiplied by this before learning (returns of ~-40..-200 "
                                 "become ~-4..-20); logs keep the env's units", low=0, low_open=True)
 
@@ -140,3 +143,19 @@ def build_configs(train_values: dict | None = None, env_values: dict | None = No
     if "steps" in train_values and train_values["steps"] is not None and "episodes" not in train_values:
         train_values["episodes"] = None
     return from_mapping(TrainConfig, train_values), from_mapping(EnvConfig, env_values or {})
+
+
+def to_yaml(config: TrainConfig, header: str = "") -> str:
+    """A commented YAML listing of every field (``key: value  # doc; allowed range``): how the files
+    in configs/train/ are written, so their comments always match the schema."""
+    import yaml
+
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    defaults = TrainConfig()
+    for name, _default, doc, allowed in field_docs():
+        value = getattr(config, name)
+        plain = list(value) if isinstance(value, tuple) else value
+        text = yaml.safe_dump({name: plain}, default_flow_style=True, width=1000).strip()[1:-1]
+        note = "" if value == getattr(defaults, name) else " (differs from the TrainConfig default)"
+        lines.append(f"{text}  # {doc}; allowed {allowed}{note}")
+    return "\n".join(lines) + "\n"

@@ -277,7 +277,7 @@ class PPOLearner:
         cfg = self.config
         reward_t = torch.as_tensor(reward, dtype=torch.float32) * cfg.reward_scale
         truncated = np.asarray(truncated, dtype=bool)
-        if truncated.any():
+        if truncated.any() and cfg.bootstrap_truncation:
             if final_obs is None:
                 raise ValueError("observe: truncated copies need their final_obs to bootstrap from")
             idx = torch.as_tensor(np.flatnonzero(truncated))

@@ -1,0 +1,31 @@
+# Equal Power benchmark: channel_agent + continuous_agent (eta, move), every user at P_max;
+# same hyperparameters. `uav-marl train --power equal` (or --config configs/train/ep.yaml).
+# Every key is a TrainConfig field; unknown keys are errors.
+layout: ep  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple' (differs from the TrainConfig default)
+seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, inf)
+episodes: 30000  # budget in finished episodes (the paper trains 5000); training stops after the update in which it is reached; null to budget by steps; allowed [1, inf)
+steps: null  # budget in env steps (slots summed over copies), rounded up to whole updates; used when episodes is null; allowed [1, inf)
+num_envs: 32  # B, copies of the system stepped together; allowed [1, 4096]
+rollout_steps: 64  # slots per copy collected between two updates; allowed [1, 100000]
+gamma: 0.99  # discount factor per slot; allowed [0, 1]
+gae_lambda: 0.95  # GAE lambda (0 = one-step TD, 1 = Monte Carlo); allowed [0, 1]
+learning_rate: 0.0003  # Adam step size of actor and critic; allowed (0, 1]
+anneal_lr: true  # decay the learning rate linearly to 0 over the budget; allowed any value
+adam_eps: 1.0e-05  # Adam epsilon; allowed (0, inf)
+update_epochs: 4  # passes over each rollout per update; allowed [1, 1000]
+num_minibatches: 4  # minibatches per epoch (the rollout is split evenly); allowed [1, inf)
+clip_coef: 0.2  # PPO ratio clip epsilon; allowed (0, inf)
+clip_vloss: false  # clip the value update around the rollout's values (CleanRL option); allowed any value
+ent_coef: 0.0  # entropy bonus coefficient, for every agent; allowed [0, inf)
+vf_coef: 0.5  # value loss coefficient; allowed [0, inf)
+max_grad_norm: 0.5  # clip the global gradient norm of each loss (actor and critic together); allowed (0, inf)
+norm_adv: true  # normalise advantages per minibatch (zero mean, unit std); allowed any value
+target_kl: null  # stop an update's epochs early when the approximate KL exceeds this; null never stops; allowed (0, inf)
+bootstrap_truncation: false  # true: a copy truncated at T_max bootstraps r + gamma V(final_obs); false (default): T_max ends the task, as its fail_penalty says (see docs/training.md: bootstrapping there traps the learners); allowed any value
+reward_scale: 0.1  # rewards are multiplied by this before learning (returns of ~-40..-200 become ~-4..-20); logs keep the env's units; allowed (0, inf)
+hidden_sizes: [64, 64]  # hidden layer widths of every actor and critic MLP; allowed [1, inf)
+activation: tanh  # hidden activation; allowed one of 'tanh', 'relu'
+log_std_init: -0.5  # initial log standard deviation of the Gaussian heads; allowed [-20, 2]
+state_dependent_std: false  # Gaussian log-std from a head on the actor features instead of a free parameter per dimension; allowed any value
+checkpoint_every: 25  # updates between two checkpoints (one is always written at the end); allowed [1, inf)
+torch_threads: 1  # torch intra-op threads (small MLPs: 1 is fastest on 2 cores); allowed [1, 256]
