@@ -73,6 +73,18 @@ def test_reward_scale_only_scales_rewards():
         np.testing.assert_array_equal(i1[agent]["delivered_bits"], i2[agent]["delivered_bits"])
 
 
+@pytest.mark.parametrize("ends_task", [False, True])
+def test_truncation_reported_as_termination_when_not_bootstrapping(ends_task):
+    env = rllib.env_creator({"layout": "hybrid", "config": {"max_time_s": 3.0}, "truncation_ends_task": ends_task})
+    env.reset(seed=0)
+    for _ in range(3):
+        _, _, term, trunc, infos = env.step({a: env.action_space[a].sample() for a in env.agents})
+    assert term["__all__"] is ends_task and trunc["__all__"] is not ends_task
+    assert infos["channel_agent"]["success"] is False and infos["channel_agent"]["mission_time_s"] == 3.0
+    config = rllib.build_algo_config(*build_configs({"layout": "hybrid"}, {}))
+    assert config.env_config["truncation_ends_task"] is True  # TrainConfig.bootstrap_truncation defaults to false
+
+
 @pytest.mark.parametrize("layout", ["hybrid", "triple"])
 def test_train_two_iterations_and_checkpoint_round_trip(ray_local, tmp_path, layout):
     from ray.rllib.algorithms.algorithm import Algorithm

@@ -92,13 +92,16 @@ def _parallel_pettingzoo_env_class() -> type:
         RLlib's ``__init__`` takes the agent ids from a set; here ``agents``/``possible_agents``
         follow the env (and are kept in step with it). ``render()`` calls the raw env's
         ``render()`` without the mode argument PettingZoo no longer takes. Rewards are multiplied
-        by ``reward_scale`` (TrainConfig.reward_scale, as the native learner does); infos are
-        untouched, so mission time and success stay in the env's units.
+        by ``reward_scale`` (TrainConfig.reward_scale, as the native learner does). With
+        ``truncation_ends_task`` (TrainConfig.bootstrap_truncation false, the native default) an
+        episode cut at T_max is reported to RLlib as terminated, so its PPO does not bootstrap
+        there either. Infos are untouched: mission time and success stay the env's.
         """
 
-        def __init__(self, env: Any, reward_scale: float = 1.0) -> None:
+        def __init__(self, env: Any, reward_scale: float = 1.0, truncation_ends_task: bool = False) -> None:
             super().__init__(env)
             self.reward_scale = float(reward_scale)
+            self.truncation_ends_task = bool(truncation_ends_task)
             self.possible_agents = list(env.possible_agents)
             self.agents = list(env.agents)
             # Spaces keyed by agent id (gymnasium's Dict sorts its keys; nothing depends on order).
@@ -114,6 +117,10 @@ def _parallel_pettingzoo_env_class() -> type:
             obs, rewards, terminateds, truncateds, infos = super().step(action_dict)
             if self.reward_scale != 1.0:
                 rewards = {a: r * self.reward_scale for a, r in rewards.items()}
+            if self.truncation_ends_task and any(truncateds.values()):
+                # TrainConfig.bootstrap_truncation false: T_max ends the task (no bootstrap from V).
+                terminateds = {a: bool(terminateds.get(a, False) or truncateds[a]) for a in truncateds}
+                truncateds = dict.fromkeys(truncateds, False)
             self.agents = list(self.par_env.agents)
             return obs, rewards, terminateds, truncateds, infos
 
@@ -131,7 +138,8 @@ def env_creator(env_context: dict) -> Any:
     config = from_mapping(EnvConfig, dict(env_context.get("config") or {}))
     raw = parallel_env(layout=env_context.get("layout", "hybrid"), config=config,
                        render_mode=env_context.get("render_mode"))
-    return _parallel_pettingzoo_env_class()(raw, reward_scale=env_context.get("reward_scale", 1.0))
+    return _parallel_pettingzoo_env_class()(raw, reward_scale=env_context.get("reward_scale", 1.0),
+                                            truncation_ends_task=env_context.get("truncation_ends_task", False))
 
 
 def register() -> None:
@@ -141,8 +149,10 @@ def register() -> None:
     register_env(ENV_ID, env_creator)
 
 
-def env_context(layout: str, env_config: EnvConfig, reward_scale: float = 1.0) -> dict:
-    return {"layout": layout, "config": as_dict(env_config), "reward_scale": float(reward_scale)}
+def env_context(layout: str, env_config: EnvConfig, reward_scale: float = 1.0,
+                truncation_ends_task: bool = False) -> dict:
+    return {"layout": layout, "config": as_dict(env_config), "reward_scale": float(reward_scale),
+            "truncation_ends_task": bool(truncation_ends_task)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -205,7 +215,8 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
 
     Mapping: batch (num_envs * rollout_steps) -> ``train_batch_size_per_learner``; minibatch,
     epochs, gamma, GAE lambda, clip, value and entropy coefficients, global-norm gradient clip one
-    to one; ``anneal_lr`` -> a linear lr schedule to 0 at ``total_env_steps``; no value-loss
+    to one; ``anneal_lr`` -> a linear lr schedule to 0 at ``total_env_steps``;
+    ``bootstrap_truncation`` false -> T_max reported as termination (see the env wrapper); no value-loss
     clipping and no KL penalty (the native defaults); hidden sizes and
     activation -> each module's ``DefaultModelConfig`` with separate actor and critic networks;
     num_envs -> env copies, split over the env runners (``envs_per_env_runner`` overrides it), so an
@@ -231,7 +242,8 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
         PPOConfig()
         .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
         .framework("torch")
-        .environment(ENV_ID, env_config=env_context(train.layout, env_config, train.reward_scale))
+        .environment(ENV_ID, env_config=env_context(train.layout, env_config, train.reward_scale,
+                                                    truncation_ends_task=not train.bootstrap_truncation))
         .env_runners(num_env_runners=int(num_env_runners), num_envs_per_env_runner=int(envs_per_env_runner),
                      rollout_fragment_length=rollout_fragment_length, num_cpus_per_env_runner=1)
         .learners(num_learners=0)
