@@ -213,7 +213,7 @@ def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConf
     except ImportError:
         rllib = None
     if rllib is not None and rllib.is_checkpoint(path):
-        policy, env_config, layout = rllib.policy_from_checkpoint(path)
+        policy, env_config, layout = rllib.policy_from_checkpoint(path, deterministic=deterministic, seed=seed)
         return policy, env_config, layout, "rllib"
     if native_error is not None:
         raise native_error
