@@ -134,3 +134,31 @@ def test_student_t_interval() -> None:
     assert s["n"] == 3 and s["mean"] == 2.0 and s["std"] == 1.0
     assert s["ci95"] == pytest.approx(4.303 / 3**0.5)
     assert ex.stats([5.0])["ci95"] == 0.0
+
+
+def test_claim_verdicts_on_synthetic_runs() -> None:
+    from trainers import claims
+
+    experiment = ex.load_experiment("users")
+    noise = (-0.5, 0.0, 0.5)
+
+    def runs_for(times: dict[str, dict[int, float]]) -> dict:
+        return {(m, float(n)): [{"seed": str(s), "mission_time_s": str(t + d + (0.1 * s if m == "ep" else 0)),
+                                 "success_rate": "1.0"} for s, d in enumerate(noise)]
+                for m, by_n in times.items() for n, t in by_n.items()}
+
+    paper_like = runs_for({"hybrid": {n: 30 + n for n in range(4, 9)},
+                           "ep": {n: 30 + n + (0 if n <= 5 else 5) for n in range(4, 9)},
+                           "triple": {n: 40 + n + (60 if n == 8 else 0) for n in range(4, 9)}})
+    verdicts = [c.verdict for c in claims.users_claims(experiment, paper_like)]
+    assert verdicts == ["holds", "holds", "holds"]
+    ep_best = runs_for({"hybrid": {n: 40 + n for n in range(4, 9)}, "ep": {n: 30 + n for n in range(4, 9)},
+                        "triple": {n: 45 + n for n in range(4, 9)}})
+    verdicts = [c.verdict for c in claims.users_claims(experiment, ep_best)]
+    assert verdicts == ["does not hold", "does not hold", "partly"]
+
+
+def test_report_says_what_was_not_run(tmp_path: Path) -> None:
+    assert ex.main(["report", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "claims.md").read_text()
+    assert text.count("**not run**") == 6 and "## Measured points" in text

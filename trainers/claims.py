@@ -218,6 +218,41 @@ def evaluate_claims(out_root: str | Path = "results", **overrides: Any) -> list[
     return claims
 
 
+def figure_tables(out_root: str | Path = "results", **overrides: Any) -> str:
+    """Markdown tables of each figure's points: mean ± 95% CI over seeds, from the summaries."""
+    out_root = Path(out_root)
+    parts = []
+    for name in ex.EXPERIMENTS:
+        experiment = ex.load_experiment(name, **overrides)
+        path = out_root / name / "summary.csv"
+        if not path.exists():
+            parts.append(f"### {experiment.spec.figure} ({name})\n\nnot run\n")
+            continue
+        rows = [r for r in ex.read_summary(path) if r["x"] is not None or experiment.spec.kind == "training"]
+        metrics = {"sweep": ("mission_time_s",), "lambda": ("eta", "quality", "energy_j"),
+                   "training": ("mission_time_s",)}[experiment.spec.kind]
+        xs = experiment.settings()
+        head = "x" if experiment.spec.kind != "training" else "setting"
+        label = experiment.spec.sweep_label or "N = 5, 100 Mb"
+        parts.append(f"### {experiment.spec.figure} ({name})\n")
+        for metric in metrics:
+            lines = [f"{metric} by method (rows) and {label} (columns), mean ± 95% CI over seeds "
+                     f"(n = seeds):\n", "| method | " + " | ".join(f"{x:g}" if x is not None else head for x in xs)
+                     + " |", "|---|" + "---|" * len(xs)]
+            for method in experiment.spec.methods:
+                cells = []
+                for x in xs:
+                    r = next((r for r in rows if r["method"] == method and r["metric"] == metric
+                              and (r["x"] == x or (x is None and r["x"] is None))), None)
+                    digits = 4 if metric == "energy_j" else 3 if metric in ("eta", "quality") else 1
+                    cells.append("" if r is None else f"{r['mean']:.{digits}f} ± {r['ci95']:.{digits}f} "
+                                 f"(n={int(r['n'])})")
+                if any(cells):
+                    lines.append(f"| {ex.LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+            parts.append("\n".join(lines) + "\n")
+    return "\n".join(parts)
+
+
 def claims_markdown(claims: list[Claim]) -> str:
     lines = ["| Figure | Claim | Verdict | Measured |", "|---|---|---|---|"]
     for c in claims:

@@ -872,11 +872,13 @@ def _main(argv: Sequence[str] | None = None) -> int:
     if args.config and args.name == "all":
         parser.error("--config names one experiment; it cannot be used with 'all'")
     if args.name == "report":
-        from trainers.claims import claims_markdown, evaluate_claims
+        from trainers.claims import claims_markdown, evaluate_claims, figure_tables
 
+        overrides = {"quick": args.quick, "seeds": args.seeds, "train_episodes": args.episodes,
+                     "eval_episodes": args.eval_episodes}
         try:
-            text = claims_markdown(evaluate_claims(args.out, quick=args.quick, seeds=args.seeds,
-                                                   train_episodes=args.episodes, eval_episodes=args.eval_episodes))
+            text = (claims_markdown(evaluate_claims(args.out, **overrides)) + "\n## Measured points\n\n"
+                    + figure_tables(args.out, **overrides))
         except ConfigError as err:
             print(f"config error: {err}", file=sys.stderr)
             return 2
