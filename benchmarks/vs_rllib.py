@@ -15,7 +15,9 @@ it: imports, Ray start, algorithm build), env-steps/s over the loop, peak memory
 curve (mean mission time over the last 100 finished episodes, at ten points) and the final mission
 time and success rate, both from training (last 100 episodes) and from an evaluation of the final
 policies (sampled actions) on the same 100 seeded episodes, next to the greedy baseline. Then the
-ratios native / RLlib. Needs the ``train`` and ``rllib`` extras.
+ratios native / RLlib. With ``--repeats K`` each trainer runs K times (the order alternating) and
+the timings are medians, the throughput ratio the median of the K paired ratios: on a shared
+machine single runs vary by tens of percent. Needs the ``train`` and ``rllib`` extras.
 """
 
 from __future__ import annotations
@@ -242,6 +244,23 @@ def run_child(kind: str, spec: dict, timeout_s: float) -> dict[str, Any]:
         return json.loads(out_path.read_text())
 
 
+TIMED = ("setup_s", "train_wall_s", "env_steps_per_s", "peak_pss_mib", "max_rss_mib")
+
+
+def combine(runs: list[dict]) -> dict[str, Any]:
+    """One trainer's repeats: the median of each timing (with every repeat's value under
+    ``repeats``); the training outcome is the first repeat's (a seeded run repeats it exactly)."""
+    out = dict(runs[0])
+    for key in TIMED:
+        values = [run[key] for run in runs]
+        out[key] = float(np.median(values))
+        out.setdefault("repeats", {})[key] = values
+    out["repeats"]["final_train_mission_time_s"] = [run["final_train"]["mission_time_s"] for run in runs]
+    out["repeats"]["final_eval_mission_time_s"] = [run["final_eval"]["mission_time_s"] for run in runs]
+    out["identical_outcome"] = all(run["final_train"] == runs[0]["final_train"] for run in runs)
+    return out
+
+
 def format_report(spec: dict, results: dict[str, dict], greedy: dict) -> str:
     n, r = results["native"], results["rllib"]
     rows = [
@@ -253,7 +272,8 @@ def format_report(spec: dict, results: dict[str, dict], greedy: dict) -> str:
         ("training wall s", f"{n['train_wall_s']:.1f}", f"{r['train_wall_s']:.1f}",
          f"native {r['train_wall_s'] / n['train_wall_s']:.2f}x shorter"),
         ("env-steps/s", f"{n['env_steps_per_s']:.0f}", f"{r['env_steps_per_s']:.0f}",
-         f"native {n['env_steps_per_s'] / r['env_steps_per_s']:.2f}x higher"),
+         f"native {results['throughput_ratio']['median']:.2f}x higher (repeats "
+         f"{results['throughput_ratio']['min']:.2f}-{results['throughput_ratio']['max']:.2f}x)"),
         ("peak PSS MiB (process tree)", f"{n['peak_pss_mib']:.0f}", f"{r['peak_pss_mib']:.0f}",
          f"rllib {r['peak_pss_mib'] / n['peak_pss_mib']:.2f}x more"),
         ("peak RSS MiB (trainer process)", f"{n['max_rss_mib']:.0f}", f"{r['max_rss_mib']:.0f}", ""),
@@ -267,8 +287,11 @@ def format_report(spec: dict, results: dict[str, dict], greedy: dict) -> str:
          f"{r['final_eval']['success_rate']:.0%}", f"greedy {greedy['success_rate']:.0%}"),
     ]
     width = max(len(row[0]) for row in rows)
+    repeats = len(n.get("repeats", {}).get("env_steps_per_s", [1]))
     lines = [f"layout {spec['layout']}, env {spec['env'] or 'defaults'}, {spec['steps']} env steps, "
-             f"seed {spec['seed']}, RLlib env runners {spec['num_env_runners']}",
+             f"seed {spec['seed']}, RLlib env runners {spec['num_env_runners']}; timings: median of {repeats} "
+             f"repeat(s); same outcome in every repeat: native {n['identical_outcome']}, "
+             f"rllib {r['identical_outcome']}",
              f"{'':{width}}  {'native':>10}  {'rllib':>10}  native vs rllib"]
     lines += [f"{a:{width}}  {b:>10}  {c:>10}  {d}" for a, b, c, d in rows]
     lines.append("learning curve (env steps: mission time s, mean of the last 100 episodes)")
@@ -291,6 +314,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="EnvConfig override, or train.KEY=VALUE for a TrainConfig field (repeatable)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--num-env-runners", type=int, default=0, help="RLlib remote env runners")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="run each trainer this many times, alternating the order; timings are medians")
     parser.add_argument("--timeout", type=float, default=3000.0, help="seconds allowed to each trainer")
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args(argv)
@@ -306,11 +331,18 @@ def main(argv: list[str] | None = None) -> int:
             env_values[key.removeprefix("env.")] = value
     spec = {"layout": args.layout, "steps": args.steps, "seed": args.seed, "env": env_values,
             "train": train_values, "num_env_runners": args.num_env_runners}
-    results = {}
-    for kind in ("native", "rllib"):
-        started = time.perf_counter()
-        results[kind] = run_child(kind, spec, args.timeout)
-        print(f"{kind}: done in {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
+    runs: dict[str, list[dict]] = {"native": [], "rllib": []}
+    for repeat in range(args.repeats):
+        # Alternate the order, so that a slow spell of a shared machine does not always hit the same trainer.
+        for kind in ("native", "rllib") if repeat % 2 == 0 else ("rllib", "native"):
+            started = time.perf_counter()
+            runs[kind].append(run_child(kind, spec, args.timeout))
+            print(f"repeat {repeat + 1}/{args.repeats} {kind}: done in {time.perf_counter() - started:.1f} s, "
+                  f"{runs[kind][-1]['env_steps_per_s']:.0f} env-steps/s", file=sys.stderr, flush=True)
+    results = {kind: combine(kind_runs) for kind, kind_runs in runs.items()}
+    ratios = [n["env_steps_per_s"] / r["env_steps_per_s"] for n, r in zip(runs["native"], runs["rllib"], strict=True)]
+    results["throughput_ratio"] = {"median": float(np.median(ratios)), "min": float(min(ratios)),
+                                   "max": float(max(ratios)), "per_repeat": ratios}
     from uav_marl.baselines import greedy
     from uav_marl.evaluation import run_episodes, summarise
 
