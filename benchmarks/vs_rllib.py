@@ -4,9 +4,9 @@
     python benchmarks/vs_rllib.py --layout triple --steps 61440 --json results.json
     python benchmarks/vs_rllib.py --env-config configs/default.yaml --num-env-runners 2
 
-Both trainers get one TrainConfig (defaults: 32 copies x 64 slots = 2048 env steps per update, 4
-epochs of 4 minibatches, separate actor and critic MLPs of ``hidden_sizes`` with tanh, torch on
-``torch_threads`` = 1 thread) and the same step budget, which both round up to whole updates. Each
+Both trainers get one TrainConfig (the defaults, or ``--set train.KEY=VALUE``; the report prints
+its batch layout and networks: separate actor and critic MLPs of ``hidden_sizes`` per agent, torch
+on ``torch_threads`` threads) and the same step budget, which both round up to whole updates. Each
 runs in its own child process, one after the other, so neither competes with the other and each
 peak memory is its own: the child's peak RSS (``ru_maxrss``) and the peak PSS summed over the child
 and its descendants (for RLlib: Ray's GCS, raylet and worker processes), sampled from /proc every
@@ -36,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from uav_marl.config import as_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 CURVE_POINTS = 10
@@ -173,6 +175,7 @@ def run_native(spec: dict) -> dict[str, Any]:
         "final_train": {"mission_time_s": float(times.mean()), "success_rate": float(success.mean())},
         "final_eval": _evaluate(result.policy(deterministic=False, seed=0), env_config, train_config.layout),
         "curve": native_curve(result.history, update_steps), "torch": torch.__version__,
+        "train_config": as_dict(train_config),
     }
 
 
@@ -216,6 +219,7 @@ def run_rllib(spec: dict) -> dict[str, Any]:
                         "success_rate": final.get("success_rate", float("nan"))},
         "final_eval": final_eval, "curve": curve, "ray": ray.__version__,
         "num_env_runners": runners, "envs_per_env_runner": summary["envs_per_env_runner"],
+        "train_config": as_dict(train_config),
     }
 
 
@@ -288,10 +292,16 @@ def format_report(spec: dict, results: dict[str, dict], greedy: dict) -> str:
     ]
     width = max(len(row[0]) for row in rows)
     repeats = len(n.get("repeats", {}).get("env_steps_per_s", [1]))
+    tc = n["train_config"]
+    if tc != r["train_config"]:
+        raise RuntimeError("the two trainers ran with different TrainConfigs")
     lines = [f"layout {spec['layout']}, env {spec['env'] or 'defaults'}, {spec['steps']} env steps, "
              f"seed {spec['seed']}, RLlib env runners {spec['num_env_runners']}; timings: median of {repeats} "
              f"repeat(s); same outcome in every repeat: native {n['identical_outcome']}, "
              f"rllib {r['identical_outcome']}",
+             f"TrainConfig: {tc['num_envs']} copies x {tc['rollout_steps']} slots per update, "
+             f"{tc['update_epochs']} epochs x {tc['num_minibatches']} minibatches, hidden {tc['hidden_sizes']} "
+             f"{tc['activation']}, lr {tc['learning_rate']:g}, torch threads {tc['torch_threads']}",
              f"{'':{width}}  {'native':>10}  {'rllib':>10}  native vs rllib"]
     lines += [f"{a:{width}}  {b:>10}  {c:>10}  {d}" for a, b, c, d in rows]
     lines.append("learning curve (env steps: mission time s, mean of the last 100 episodes)")
