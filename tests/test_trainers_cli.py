@@ -151,3 +151,18 @@ def test_bad_set_and_conflicting_flags(tmp_path, capsys):
     with pytest.raises(SystemExit):
         uav_main(["train", "--agents", "3", "--power", "equal"])
     assert "Equal Power has 2 agents" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, layout", [
+    (["--agents", "2"], "hybrid"),
+    (["--agents", "3"], "triple"),
+    (["--power", "equal"], "ep"),
+    (["--agents", "2", "--power", "equal"], "ep"),
+    (["--layout", "ep"], "ep"),
+])
+def test_layout_flags(flags, layout):
+    from trainers.cli import configs_from_args, train_parser
+
+    parser = train_parser()
+    train_config, _ = configs_from_args(parser.parse_args(flags), parser)
+    assert train_config.layout == layout

@@ -58,7 +58,9 @@ def train_parser() -> argparse.ArgumentParser:
 def _layout_from_flags(args: argparse.Namespace, parser: argparse.ArgumentParser) -> str | None:
     chosen = []
     if args.agents is not None:
-        chosen.append(("--agents", AGENTS_TO_LAYOUT[args.agents]))
+        # --agents 2 --power equal is the Equal Power benchmark: two agents, powers fixed.
+        equal_power = args.agents == 2 and args.power == "equal"
+        chosen.append(("--agents", "ep" if equal_power else AGENTS_TO_LAYOUT[args.agents]))
     if args.power == "equal":
         chosen.append(("--power equal", "ep"))
     if args.layout is not None:
