@@ -120,6 +120,8 @@ class ExperimentSpec:
                              "the repository root, '{method}' replaced by the method; its env entry is "
                              "ignored: the experiment's env rules); a missing file or '' means the "
                              "TrainConfig defaults")
+    zoom_x: tuple[float, ...] = spec((), "sweeps: [low, high] x range of a zoomed-in inset (as in the "
+                                     "paper's Fig. 4); [] for none", length=None)
     curve_bin_episodes: int = spec(50, "training curves: episodes averaged per plotted point", low=1)
 
     def __post_init__(self) -> None:
@@ -132,6 +134,8 @@ class ExperimentSpec:
                 raise ConfigError(f"sweep_field: {self.sweep_field!r} is not an EnvConfig field")
             if not self.sweep_values:
                 raise ConfigError("sweep_values: a sweep needs at least one value")
+        if self.zoom_x and (len(self.zoom_x) != 2 or self.zoom_x[0] >= self.zoom_x[1]):
+            raise ConfigError(f"zoom_x: {self.zoom_x} must be [low, high] with low < high")
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError(f"methods: {self.methods} lists a method twice")
 
@@ -529,7 +533,7 @@ def run_experiment(experiment: Experiment, out_root: str | Path = "results", job
     elapsed = time.perf_counter() - started
     summary_rows = summarise_experiment(experiment, out_dir)
     write_summary(out_dir / "summary.csv", summary_rows)
-    plot_experiment(experiment, summary_rows, out_dir / "figure.png")
+    plot_experiment(experiment, summary_rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
     return {"out_dir": out_dir, "jobs": len(all_jobs), "ran": len(pending) - len(failures),
             "skipped": len(all_jobs) - len(pending) - len(reused), "reused": len(reused), "failures": failures,
             "elapsed_s": elapsed}
@@ -621,14 +625,23 @@ def _float(text: str) -> float:
     return float(text) if text not in ("", None) else math.nan
 
 
-def summarise_experiment(experiment: Experiment, out_dir: Path) -> list[dict[str, Any]]:
-    """Summary rows (one per method, setting and metric) from the runs that match the spec."""
+def matching_runs(experiment: Experiment, out_dir: Path) -> dict[tuple[str, float | None], list[dict[str, str]]]:
+    """runs.csv rows of the experiment's current jobs (stale rows of other settings left out), by
+    (method, x), in seed order."""
     jobs = {job.config_hash: job for job in make_jobs(experiment)}
     grouped: dict[tuple[str, float | None], list[dict[str, str]]] = defaultdict(list)
     for row in read_runs(out_dir / "runs.csv"):
         job = jobs.get(row["config_hash"])
         if job is not None:
             grouped[(job.method, job.x)].append(row)
+    for rows in grouped.values():
+        rows.sort(key=lambda r: int(r["seed"]))
+    return dict(grouped)
+
+
+def summarise_experiment(experiment: Experiment, out_dir: Path) -> list[dict[str, Any]]:
+    """Summary rows (one per method, setting and metric) from the runs that match the spec."""
+    grouped = matching_runs(experiment, out_dir)
     out = []
     for method in experiment.spec.methods:
         for x in experiment.settings():
@@ -695,16 +708,23 @@ def _series(rows: list[dict[str, Any]], method: str, metric: str) -> tuple[np.nd
 
 
 def _line(ax: Any, x: np.ndarray, mean: np.ndarray, half: np.ndarray, method: str, label: str | None = None,
-          **style: Any) -> None:
+          clip: tuple[float, float] | None = None, **style: Any) -> None:
+    """Mean line and its CI band; ``clip`` bounds the band to the quantity's range (mission time
+    lies in [0, T_max], so a band beyond is drawn to the bound)."""
     kwargs = {**STYLES.get(method, {}), **style}
     color = kwargs.get("color")
     ax.plot(x, mean, label=label or LABELS.get(method, method), markersize=5, linewidth=1.6, **kwargs)
     if np.any(half > 0):
-        ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.18, linewidth=0)
+        low, high = mean - half, mean + half
+        if clip is not None:
+            low, high = np.clip(low, *clip), np.clip(high, *clip)
+        ax.fill_between(x, low, high, color=color, alpha=0.12, linewidth=0)
 
 
-def plot_experiment(experiment: Experiment, rows: list[dict[str, Any]], path: Path) -> None:
-    """The experiment's figure, from its summary rows (matplotlib, Agg backend)."""
+def plot_experiment(experiment: Experiment, rows: list[dict[str, Any]], path: Path,
+                    runs: dict[tuple[str, float | None], list[dict[str, str]]] | None = None) -> None:
+    """The experiment's figure, from its summary rows (matplotlib, Agg backend); with ``runs``
+    (see :func:`matching_runs`) each seed's value is drawn as a small dot beside the mean."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -713,7 +733,7 @@ def plot_experiment(experiment: Experiment, rows: list[dict[str, Any]], path: Pa
     spec_ = experiment.spec
     fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=120)
     if spec_.kind == "sweep":
-        _plot_sweep(ax, experiment, rows)
+        _plot_sweep(ax, experiment, rows, runs or {})
     elif spec_.kind == "lambda":
         _plot_lambda(ax, experiment, rows)
     else:
@@ -737,19 +757,50 @@ def _footnote(experiment: Experiment, rows: list[dict[str, Any]]) -> str:
             f"evaluation episodes per seed")
 
 
-def _plot_sweep(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) -> None:
+def _plot_sweep(ax: Any, experiment: Experiment, rows: list[dict[str, Any]],
+                runs: dict[tuple[str, float | None], list[dict[str, str]]]) -> None:
     spec_ = experiment.spec
-    for method in spec_.methods:
-        x, mean, half = _series(rows, method, "mission_time_s")
-        if x.size:
-            _line(ax, x, mean, half, method)
+    values = list(spec_.sweep_values)
+    step = (max(values) - min(values)) / max(len(values) - 1, 1) if len(values) > 1 else 1.0
+    seeded = [m for m in spec_.methods if m not in REFERENCE_METHODS]
+    t_max = experiment.env.max_time_s
+    axes = [ax]
+    if spec_.zoom_x:
+        inset = ax.inset_axes((0.42, 0.56, 0.34, 0.3))
+        axes.append(inset)
+    for axis in axes:
+        for method in spec_.methods:
+            x, mean, half = _series(rows, method, "mission_time_s")
+            if x.size:
+                _line(axis, x, mean, half, method, clip=(0.0, t_max))
+            if method in seeded:  # each seed, offset sideways per method so the dots do not overlap
+                offset = (seeded.index(method) - (len(seeded) - 1) / 2) * 0.04 * step
+                dots = [(v + offset, _float(r["mission_time_s"])) for v in values
+                        for r in runs.get((method, v), [])]
+                if dots:
+                    axis.scatter(*zip(*dots, strict=True), s=10, color=STYLES[method]["color"], alpha=0.6,
+                                 linewidths=0, zorder=3)
+    if spec_.zoom_x:
+        lo, hi = spec_.zoom_x
+        inside = [r["mean"] for r in rows if r["metric"] == "mission_time_s" and r["x"] not in (None, "")
+                  and lo <= float(r["x"]) <= hi and r["method"] in RL_METHODS + ("greedy",)]
+        if inside:
+            inset.set_xlim(lo - 0.1 * step, hi + 0.1 * step)
+            inset.set_ylim(min(inside) - 1.5, max(inside) + 1.5)
+            inset.set_xticks([v for v in values if lo <= v <= hi])
+            inset.tick_params(labelsize=7)
+            inset.grid(True, alpha=0.3)
+            inset.set_title("zoom (means)", fontsize=7)
+            ax.indicate_inset_zoom(inset, edgecolor="0.4")
+        else:
+            inset.remove()
     ax.axhline(experiment.env.max_time_s, color="0.5", linestyle=":", linewidth=1,
                label=f"$T_{{max}}$ = {experiment.env.max_time_s:g} s")
     ax.set_xlabel(spec_.sweep_label or spec_.sweep_field)
-    ax.set_ylabel("Mission time (s)")
+    ax.set_ylabel("Mission time (s); dots: single seeds")
     ax.set_xticks(list(spec_.sweep_values))
-    ax.set_ylim(0, experiment.env.max_time_s * 1.08)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.set_ylim(0, experiment.env.max_time_s * 1.12)
+    ax.legend(fontsize=7.5, loc="lower right", ncol=2, framealpha=0.9)
 
 
 def analytic_curve(env: EnvConfig, lambdas: np.ndarray) -> dict[str, np.ndarray]:
@@ -906,7 +957,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         if args.plot_only:
             rows = summarise_experiment(experiment, out_dir)
             write_summary(out_dir / "summary.csv", rows)
-            plot_experiment(experiment, rows, out_dir / "figure.png")
+            plot_experiment(experiment, rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
             print(f"{name}: wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
             continue
         report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
