@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
-from trainers.config import TrainConfig, build_configs, load_train_yaml
-from uav_marl.config import ConfigError, EnvConfig, as_dict, load_yaml, parse_set_option
+from trainers.config import TrainConfig, apply_set_options, build_configs, load_train_yaml
+from uav_marl.config import ConfigError, EnvConfig, as_dict, load_yaml
 from uav_marl.evaluation import format_summary, mean_ci95, run_episodes, summarise
 
 AGENTS_TO_LAYOUT = {2: "hybrid", 3: "triple"}
@@ -80,14 +80,7 @@ def configs_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser)
     train_values, env_values = load_train_yaml(args.config) if args.config else ({}, {})
     if args.env_config:
         env_values.update(load_yaml(args.env_config))
-    for item in args.set:
-        key, value = parse_set_option(item)
-        if key.startswith("train."):
-            train_values[key[len("train."):]] = value
-        elif key.startswith("env."):
-            env_values[key[len("env."):]] = value
-        else:
-            env_values[key] = value
+    apply_set_options(args.set, train_values, env_values)
     layout = _layout_from_flags(args, parser)
     if layout is not None:
         train_values["layout"] = layout

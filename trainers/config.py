@@ -19,6 +19,7 @@ from uav_marl.config import (
     as_dict,
     from_mapping,
     load_yaml,
+    parse_set_option,
     validate,
 )
 from uav_marl.config import field_docs as _field_docs
@@ -116,6 +117,19 @@ class TrainConfig:
 def field_docs() -> list[tuple[str, Any, str, str]]:
     """(name, default, doc, allowed range) of every TrainConfig field (for the README table)."""
     return _field_docs(TrainConfig)
+
+
+def apply_set_options(assignments: list[str], train_values: dict, env_values: dict) -> None:
+    """Route CLI ``--set key=value`` items: ``train.key`` to TrainConfig values, ``env.key`` or a bare
+    key to EnvConfig values (both dicts are updated in place)."""
+    for item in assignments:
+        key, value = parse_set_option(item)
+        if key.startswith("train."):
+            train_values[key[len("train."):]] = value
+        elif key.startswith("env."):
+            env_values[key[len("env."):]] = value
+        else:
+            env_values[key] = value
 
 
 def load_train_yaml(path: str | Path) -> tuple[dict, dict]:

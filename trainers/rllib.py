@@ -43,8 +43,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from trainers.config import TrainConfig, build_configs, load_train_yaml
-from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml, parse_set_option
+from trainers.config import TrainConfig, apply_set_options, build_configs, load_train_yaml
+from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml
 from uav_marl.vector import LAYOUTS
 
 ENV_ID = "uav_semcom_v0_rllib"
@@ -487,14 +487,7 @@ def configs_from_args(config_path: str | None, assignments: Sequence[str], *, en
             env_values.update(env_part)
     if env_config_path:
         env_values.update(load_yaml(env_config_path))
-    for item in assignments:
-        key, value = parse_set_option(item)
-        if key.startswith("train."):
-            train_values[key[len("train."):]] = value
-        elif key.startswith("env."):
-            env_values[key[len("env."):]] = value
-        else:
-            env_values[key] = value
+    apply_set_options(assignments, train_values, env_values)
     if layout is not None:
         train_values["layout"] = layout
     if seed is not None:
