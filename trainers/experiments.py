@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import gzip
 import hashlib
 import json
 import math
@@ -341,7 +342,7 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
             _set_single_thread()
             policy, history = _train(job, env, out_dir / "runs" / job.stem)
             if history:
-                path = out_dir / "histories" / f"{job.stem}.csv"
+                path = out_dir / "histories" / f"{job.stem}.csv.gz"
                 _write_history(path, history)
                 row["history"] = str(path.relative_to(out_dir))
             layout = job.method
@@ -428,19 +429,26 @@ def _plain(value: Any) -> Any:
 
 
 def _write_history(path: Path, rows: list[dict[str, Any]]) -> None:
+    """A per-episode history as CSV (gzip-compressed when the name ends in .gz; floats to 7
+    significant digits, which keeps mission times exact and returns to 1e-7 relative)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fields = list(dict.fromkeys(k for row in rows for k in row))
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
+    tmp = path.with_name(path.name + ".tmp")
+    with _open_text(tmp, "w") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({k: f"{v:.7g}" if isinstance(v, float) else v for k, v in row.items()} for row in rows)
     tmp.replace(path)
 
 
+def _open_text(path: Path, mode: str) -> Any:
+    gz = path.name.endswith(".gz") or path.name.endswith(".gz.tmp")
+    return gzip.open(path, mode + "t", newline="") if gz else path.open(mode, newline="")
+
+
 def history_mission_times(path: Path) -> np.ndarray:
-    """Per-episode mission times of a history CSV, in episode order."""
-    with path.open(newline="") as f:
+    """Per-episode mission times of a history CSV (.csv or .csv.gz), in episode order."""
+    with _open_text(Path(path), "r") as f:
         rows = list(csv.DictReader(f))
     key = next((k for k in ("mission_time_s", "mission_time", "episode_time_s") if rows and k in rows[0]), None)
     if key is None:
@@ -731,7 +739,7 @@ def plot_experiment(experiment: Experiment, rows: list[dict[str, Any]], path: Pa
     import matplotlib.pyplot as plt
 
     spec_ = experiment.spec
-    fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 5.6 if spec_.kind == "lambda" else 4.6), dpi=120)
     if spec_.kind == "sweep":
         _plot_sweep(ax, experiment, rows, runs or {})
     elif spec_.kind == "lambda":
@@ -849,7 +857,8 @@ def _plot_lambda(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) ->
     ax.set_ylim(0, 1.05)
     right.set_ylim(0, None)
     ax.set_xticks(list(spec_.sweep_values))
-    ax.legend(handles=handles, labels=[h.get_label() for h in handles], fontsize=7.5, loc="upper left")
+    ax.legend(handles=handles, labels=[h.get_label() for h in handles], fontsize=7.5, loc="upper center",
+              bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
 
 
 def _plot_training(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) -> None:
@@ -858,7 +867,7 @@ def _plot_training(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) 
         if method in RL_METHODS:
             x, mean, half = _series(rows, method, "train_mission_time_s")
             if x.size:
-                _line(ax, x, mean, half, method, marker="")
+                _line(ax, x, mean, half, method, marker="", clip=(0.0, experiment.env.max_time_s))
         else:
             value = next((r for r in rows if r["method"] == method and r["metric"] == "mission_time_s"), None)
             if value is not None:

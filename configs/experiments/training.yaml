@@ -13,6 +13,11 @@ env:
   num_users: 5
   data_bits: 100.0e+6
   quality_weight: 0.5
+# The learners' TrainConfig is configs/train/METHOD.yaml with these values on top (pinned so that
+# retuning the trainer's defaults for long runs does not silently change this figure's settings).
+train:
+  num_envs: 32
+  rollout_steps: 64
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots
