@@ -16,11 +16,9 @@ from typing import Any
 import numpy as np
 
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
-from trainers.config import TrainConfig, apply_set_options, build_configs, load_train_yaml
+from trainers.config import TrainConfig, apply_set_options, build_configs, layout_from_flags, load_train_yaml
 from uav_marl.config import ConfigError, EnvConfig, as_dict, load_yaml
 from uav_marl.evaluation import format_summary, mean_ci95, run_episodes, summarise
-
-AGENTS_TO_LAYOUT = {2: "hybrid", 3: "triple"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -56,23 +54,10 @@ def train_parser() -> argparse.ArgumentParser:
 
 
 def _layout_from_flags(args: argparse.Namespace, parser: argparse.ArgumentParser) -> str | None:
-    chosen = []
-    if args.agents is not None:
-        # --agents 2 --power equal is the Equal Power benchmark: two agents, powers fixed.
-        equal_power = args.agents == 2 and args.power == "equal"
-        chosen.append(("--agents", "ep" if equal_power else AGENTS_TO_LAYOUT[args.agents]))
-    if args.power == "equal":
-        chosen.append(("--power equal", "ep"))
-    if args.layout is not None:
-        chosen.append(("--layout", args.layout))
-    if args.power == "learned" and args.agents is None and args.layout is None:
-        chosen.append(("--power learned", "hybrid"))
-    if args.agents == 3 and args.power == "equal":
-        parser.error("--agents 3 --power equal: Triple PPO learns the powers; Equal Power has 2 agents")
-    layouts = {layout for _, layout in chosen}
-    if len(layouts) > 1:
-        parser.error("conflicting layout flags: " + ", ".join(f"{flag} -> {layout}" for flag, layout in chosen))
-    return layouts.pop() if layouts else None
+    try:
+        return layout_from_flags(args.agents, args.power, args.layout)
+    except ConfigError as err:
+        parser.error(str(err))
 
 
 def configs_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig]:

@@ -119,6 +119,35 @@ def field_docs() -> list[tuple[str, Any, str, str]]:
     return _field_docs(TrainConfig)
 
 
+def layout_for(agents: int, power: str | None) -> str:
+    """``--agents 2`` is Hybrid Action, ``--agents 2 --power equal`` Equal Power, ``--agents 3`` Triple PPO."""
+    if agents == 2:
+        return "ep" if power == "equal" else "hybrid"
+    if agents == 3:
+        if power == "equal":
+            raise ConfigError("--agents 3 --power equal: Triple PPO learns the powers; Equal Power has 2 agents")
+        return "triple"
+    raise ConfigError(f"--agents: {agents} is not allowed; expected 2 or 3")
+
+
+def layout_from_flags(agents: int | None, power: str | None, layout: str | None) -> str | None:
+    """The layout named by ``--agents``/``--power``/``--layout``, as the native CLI reads them."""
+    chosen: list[tuple[str, str]] = []
+    if agents is not None:
+        flag = f"--agents {agents}" + (" --power equal" if power == "equal" else "")
+        chosen.append((flag, layout_for(agents, power)))
+    elif power == "equal":
+        chosen.append(("--power equal", "ep"))
+    elif power == "learned" and layout is None:
+        chosen.append(("--power learned", "hybrid"))
+    if layout is not None:
+        chosen.append(("--layout", layout))
+    layouts = {name for _, name in chosen}
+    if len(layouts) > 1:
+        raise ConfigError("conflicting layout flags: " + ", ".join(f"{flag} -> {name}" for flag, name in chosen))
+    return layouts.pop() if layouts else None
+
+
 def apply_set_options(assignments: list[str], train_values: dict, env_values: dict) -> None:
     """Route CLI ``--set key=value`` items: ``train.key`` to TrainConfig values, ``env.key`` or a bare
     key to EnvConfig values (both dicts are updated in place)."""

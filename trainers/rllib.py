@@ -43,7 +43,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from trainers.config import TrainConfig, apply_set_options, build_configs, load_train_yaml
+from trainers.config import (
+    TrainConfig,
+    apply_set_options,
+    build_configs,
+    layout_from_flags,
+    load_train_yaml,
+)
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml
 from uav_marl.vector import LAYOUTS
 
@@ -62,17 +68,6 @@ _TRAIN_FIELDS = {name for name in TrainConfig.__dataclass_fields__}
 # ---------------------------------------------------------------------------------------------
 # Agents and layouts
 # ---------------------------------------------------------------------------------------------
-def layout_for(agents: int, power: str | None) -> str:
-    """``--agents 2`` is Hybrid Action, ``--agents 2 --power equal`` Equal Power, ``--agents 3`` Triple PPO."""
-    if agents == 2:
-        return "ep" if power == "equal" else "hybrid"
-    if agents == 3:
-        if power == "equal":
-            raise ConfigError("--power equal: only with --agents 2 (Equal Power has no power agent)")
-        return "triple"
-    raise ConfigError(f"--agents: {agents} is not allowed; expected 2 or 3")
-
-
 def agent_to_module(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
     """RLlib policy mapping: every agent is trained by its own module, named after it."""
     return agent_id
@@ -450,24 +445,6 @@ def policy_from_checkpoint(path: str | Path, deterministic: bool = False, seed: 
 # ---------------------------------------------------------------------------------------------
 # Configuration from the command line (the native trainer's flags, trainers.cli)
 # ---------------------------------------------------------------------------------------------
-def layout_from_flags(agents: int | None, power: str | None, layout: str | None) -> str | None:
-    """The layout named by ``--agents``/``--power``/``--layout``, as the native CLI reads them."""
-    chosen: list[tuple[str, str]] = []
-    if agents is not None:
-        flag = f"--agents {agents}" + (" --power equal" if power == "equal" else "")
-        chosen.append((flag, layout_for(agents, power)))
-    elif power == "equal":
-        chosen.append(("--power equal", "ep"))
-    elif power == "learned" and layout is None:
-        chosen.append(("--power learned", "hybrid"))
-    if layout is not None:
-        chosen.append(("--layout", layout))
-    layouts = {name for _, name in chosen}
-    if len(layouts) > 1:
-        raise ConfigError("conflicting layout flags: " + ", ".join(f"{flag} -> {name}" for flag, name in chosen))
-    return layouts.pop() if layouts else None
-
-
 def configs_from_args(config_path: str | None, assignments: Sequence[str], *, env_config_path: str | None = None,
                       layout: str | None = None, seed: int | None = None, steps: int | None = None,
                       episodes: int | None = None, num_envs: int | None = None) -> tuple[TrainConfig, EnvConfig]:
