@@ -10,8 +10,9 @@ import pytest
 
 import uav_marl
 from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT, EnvConfig, UAVSemComVector, physics
-from uav_marl.baselines import greedy, hover, mission_time_lower_bound_s
+from uav_marl.baselines import greedy, hover
 from uav_marl.evaluation import run_episodes
+from uav_marl.planning import mission_time_lower_bound_s
 
 EASY = {"ref_gain_db": -30.0}
 

@@ -18,7 +18,7 @@ import numpy as np
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
 from trainers.config import TrainConfig, apply_set_options, build_configs, layout_from_flags, load_train_yaml
 from uav_marl.config import ConfigError, EnvConfig, as_dict, load_yaml
-from uav_marl.evaluation import format_summary, mean_ci95, run_episodes, summarise
+from uav_marl.evaluation import format_references, format_summary, paired_references, run_episodes, summarise
 
 
 # ---------------------------------------------------------------------------------------------
@@ -159,11 +159,11 @@ def train_main(argv: Sequence[str]) -> int:
 # ---------------------------------------------------------------------------------------------
 def evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uav-marl evaluate",
-                                description="Evaluate a trained run (or checkpoint) and the greedy baseline on "
-                                            "the same episodes; prints a summary and writes JSON.")
+                                description="Evaluate a trained run (or checkpoint), the greedy baseline and the "
+                                            "planner on the same episodes; prints a summary and writes JSON.")
     p.add_argument("path", metavar="RUN_DIR_OR_CHECKPOINT")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0, help="episode i is seeded with seed + i (both policies)")
+    p.add_argument("--seed", type=int, default=0, help="episode i is seeded with seed + i (every policy)")
     p.add_argument("--deterministic", action="store_true",
                    help="act with the mode of each policy (default: sample from it)")
     p.add_argument("--render", metavar="OUT.png", help="draw the first episode's trajectory into a PNG file")
@@ -228,17 +228,13 @@ def evaluate_main(argv: Sequence[str]) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
-    from uav_marl.baselines import greedy
-
     policy, env_config, layout, kind = load_policy(args.path, args.deterministic, args.seed)
     trained = run_episodes(policy, env_config, layout, args.episodes, args.seed)
-    baseline = run_episodes(greedy, env_config, layout, args.episodes, args.seed)
-    diff_mean, diff_half = mean_ci95(trained["mission_time_s"] - baseline["mission_time_s"])
+    references = paired_references(trained, env_config, layout, args.episodes, args.seed)
     report = {
         "path": str(args.path), "backend": kind, "layout": layout, "episodes": args.episodes, "seed": args.seed,
-        "deterministic": bool(args.deterministic),
-        "policy": summarise(trained), "greedy": summarise(baseline),
-        "paired_difference_s": {"mean": diff_mean, "ci95": [diff_mean - diff_half, diff_mean + diff_half]},
+        "deterministic": bool(args.deterministic), "policy": summarise(trained), **references["references"],
+        **{key: value for key, value in references.items() if key != "references"},
         "env_config": as_dict(env_config),
     }
     target = Path(args.path)
@@ -255,9 +251,7 @@ def evaluate_main(argv: Sequence[str]) -> int:
     else:
         mode = "deterministic" if args.deterministic else "stochastic"
         print(format_summary(f"trained ({layout}, {mode})", report["policy"]))
-        print(format_summary("greedy", report["greedy"]))
-        print(f"paired difference (trained - greedy): {diff_mean:+.2f} s "
-              f"(95% CI [{diff_mean - diff_half:+.2f}, {diff_mean + diff_half:+.2f}])")
+        print("\n".join(format_references("trained", references)))
         print(f"wrote {output}" + (f" and {args.render}" if args.render else ""))
     return 0
 

@@ -10,7 +10,7 @@ Methods:
 * ``hybrid``, ``ep``, ``triple``: PPO learners (``trainers.loop.train``), then a deterministic
   evaluation of the trained policy on ``eval_episodes`` fresh episodes;
 * ``greedy``, ``hover``, ``random``: the non-learning baselines of :mod:`uav_marl.baselines`;
-* ``lower_bound``: the analytic lower bound on mean mission time (one value per setting);
+* ``lower_bound``: the lower bound on expected mission time of :mod:`uav_marl.planning` (one value per setting);
 * ``analytic``: the per-bit optimum eta*(lambda) and its Q and energy (one value per setting).
 
 Every finished job appends one row, with a hash of everything that determines its result, to
@@ -51,9 +51,11 @@ from typing import Any
 import numpy as np
 
 from uav_marl import physics
-from uav_marl.baselines import BASELINES, best_model_scale, mission_time_lower_bound_s
+from uav_marl.actions import best_model_scale
+from uav_marl.baselines import BASELINES
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml, spec, validate
 from uav_marl.evaluation import mean_ci95, run_episodes
+from uav_marl.planning import mission_time_lower_bound_s
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = ROOT / "configs" / "experiments"
@@ -69,7 +71,7 @@ JOB_SCHEMA = 1
 EVAL_SEED_STRIDE = 10**6
 
 LABELS = {
-    "hybrid": "Hybrid Action", "ep": "EP", "triple": "Triple PPO", "greedy": "Greedy (centroid)",
+    "hybrid": "Hybrid Action", "ep": "EP", "triple": "Triple PPO", "greedy": "Greedy (centroid)", "planner": "Planner",
     "hover": "Hover", "random": "Random", "lower_bound": "Lower bound", "analytic": "Analytic optimum",
 }
 STYLES = {
@@ -77,6 +79,7 @@ STYLES = {
     "ep": {"color": "tab:blue", "marker": "s"},
     "triple": {"color": "tab:green", "marker": "^"},
     "greedy": {"color": "tab:gray", "marker": "D", "linestyle": "--"},
+    "planner": {"color": "tab:purple", "marker": "P", "linestyle": "-."},
     "hover": {"color": "tab:brown", "marker": "x", "linestyle": ":"},
     "random": {"color": "tab:purple", "marker": "v", "linestyle": ":"},
     "lower_bound": {"color": "black", "marker": "", "linestyle": "--"},

@@ -40,7 +40,7 @@ from trainers.checkpoint import (
 from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.ppo import PPOLearner
-from uav_marl.baselines import Policy
+from uav_marl.actions import Policy
 from uav_marl.config import EnvConfig, as_dict, from_mapping
 from uav_marl.vector import UAVSemComVector
 

@@ -8,9 +8,10 @@ import json
 import sys
 from collections.abc import Sequence
 
-from uav_marl.baselines import BASELINES, mission_time_lower_bound_s
+from uav_marl.baselines import BASELINES
 from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml, parse_set_option
 from uav_marl.evaluation import format_summary, run_episodes, summarise
+from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, Planner, PlannerConfig, episode_lower_bounds_for
 from uav_marl.vector import LAYOUTS
 
 TRAINER_COMMANDS = ("train", "evaluate", "experiment")
@@ -33,18 +34,33 @@ def baseline_main(argv: Sequence[str]) -> int:
     parser.add_argument("--config", help="YAML file of EnvConfig fields")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override one EnvConfig field (repeatable)")
+    planner = parser.add_argument_group("planner options (docs/model.md, 'Planner')")
+    planner.add_argument("--objective", choices=OBJECTIVES, help="channel objective (default maxweight)")
+    planner.add_argument("--sic-order", choices=SIC_ORDERS, help="SIC order via powers (default received)")
+    planner.add_argument("--trajectory", choices=TRAJECTORIES, help="UAV flight (default centroid)")
+    planner.add_argument("--enumeration-limit", type=int, help="largest M^N_active enumerated (default 8192)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
+    options = {key: value for key, value in (("objective", args.objective), ("sic_order", args.sic_order),
+                                             ("trajectory", args.trajectory),
+                                             ("enumeration_limit", args.enumeration_limit)) if value is not None}
+    if options and args.name != "planner":
+        parser.error("--objective, --sic-order, --trajectory and --enumeration-limit apply to the planner only")
     config = env_config_from_args(args.config, args.set)
-    summary = summarise(run_episodes(BASELINES[args.name](args.seed), config, args.layout, args.episodes, args.seed))
-    summary["lower_bound_s"] = mission_time_lower_bound_s(config)
+    try:
+        policy = Planner(PlannerConfig(**options)) if options else BASELINES[args.name](args.seed)
+    except ValueError as err:
+        parser.error(str(err))
+    summary = summarise(run_episodes(policy, config, args.layout, args.episodes, args.seed))
+    summary["lower_bound_s"] = float(episode_lower_bounds_for(config, args.episodes, args.seed).mean())
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print(format_summary(args.name, summary))
-        print(f"lower bound on mean mission time: {summary['lower_bound_s']:.2f} s")
+        ratio = summary["mission_time_s"]["mean"] / summary["lower_bound_s"]
+        print(f"lower bound on these episodes: {summary['lower_bound_s']:.2f} s ({args.name} / bound = {ratio:.3f})")
     return 0
 
 
@@ -53,9 +69,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = ("baseline", *TRAINER_COMMANDS)
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
         print("usage: uav-marl {" + ",".join(commands) + "} ...\n\n"
-              "  baseline    run a non-learning policy (greedy, hover, random)\n"
+              "  baseline    run a non-learning policy (greedy, hover, planner, random)\n"
               "  train       train independent PPO learners (needs torch)\n"
-              "  evaluate    evaluate a trained run or checkpoint against greedy\n"
+              "  evaluate    evaluate a trained run or checkpoint against greedy and the planner\n"
               "  experiment  regenerate a figure of the paper", file=sys.stderr)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     try:

@@ -11,9 +11,13 @@ from typing import Any
 
 import numpy as np
 
-from uav_marl.baselines import Policy
+from uav_marl.actions import Policy
+from uav_marl.baselines import greedy
 from uav_marl.config import EnvConfig
+from uav_marl.planning import Planner, episode_lower_bounds_for
 from uav_marl.vector import UAVSemComVector
+
+REFERENCES: dict[str, Policy] = {"greedy": greedy, "planner": Planner()}
 
 
 def mean_ci95(values: np.ndarray) -> tuple[float, float]:
@@ -74,3 +78,34 @@ def format_summary(name: str, summary: dict[str, Any]) -> str:
             f"[{t['ci95'][0]:.2f}, {t['ci95'][1]:.2f}]), success {summary['success_rate']:.0%}, "
             f"eta {summary['eta']:.3f}, Q {summary['quality']:.4f}, energy {summary['energy_j']:.4f} J "
             f"over {summary['episodes']} episodes")
+
+
+def paired_references(results: dict[str, np.ndarray], config: EnvConfig, layout: str = "hybrid",
+                      episodes: int = 100, seed: int = 0) -> dict[str, Any]:
+    """Greedy and the planner on the episodes that ``results`` came from, with paired differences.
+
+    Returns ``{"references": {name: summary}, "paired_difference_s": {name: {"mean", "ci95"}},
+    "lower_bound_s": mean per-episode bound, "ratio_to_planner": mean time / planner's}``; a
+    difference is ``results - reference`` per episode, so a negative one means ``results`` is faster.
+    """
+    times = results["mission_time_s"]
+    out: dict[str, Any] = {"references": {}, "paired_difference_s": {}}
+    for name, policy in REFERENCES.items():
+        reference = run_episodes(policy, config, layout, episodes, seed)
+        out["references"][name] = summarise(reference)
+        mean, half = mean_ci95(times - reference["mission_time_s"])
+        out["paired_difference_s"][name] = {"mean": mean, "ci95": [mean - half, mean + half]}
+    out["lower_bound_s"] = float(episode_lower_bounds_for(config, episodes, seed).mean())
+    out["ratio_to_planner"] = float(times.mean() / out["references"]["planner"]["mission_time_s"]["mean"])
+    return out
+
+
+def format_references(name: str, report: dict[str, Any]) -> list[str]:
+    """Lines that print :func:`paired_references`' report beside a method called ``name``."""
+    lines = [format_summary(ref, summary) for ref, summary in report["references"].items()]
+    for ref, diff in report["paired_difference_s"].items():
+        lines.append(f"paired difference ({name} - {ref}): {diff['mean']:+.2f} s "
+                     f"(95% CI [{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}])")
+    lines.append(f"{name} / planner: {report['ratio_to_planner']:.3f}; lower bound on these episodes: "
+                 f"{report['lower_bound_s']:.2f} s (no policy's mean is below it)")
+    return lines
