@@ -1,8 +1,8 @@
 """Native trainer vs Ray RLlib PPO, side by side on the same env config, env steps and networks.
 
-    python benchmarks/vs_rllib.py                                   # hybrid, configs/easy.yaml, 102400 steps
+    python benchmarks/vs_rllib.py                                   # hybrid, uav_marl/configs/easy.yaml, 102400 steps
     python benchmarks/vs_rllib.py --layout triple --steps 61440 --json results.json
-    python benchmarks/vs_rllib.py --env-config configs/default.yaml --num-env-runners 2
+    python benchmarks/vs_rllib.py --env-config uav_marl/configs/default.yaml --num-env-runners 2
 
 Both trainers get one TrainConfig (the defaults, or ``--set train.KEY=VALUE``; the report prints
 its batch layout and networks: separate actor and critic MLPs of ``hidden_sizes`` per agent, torch
@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from uav_marl.config import as_dict
+from uav_marl.configs import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 CURVE_POINTS = 10
@@ -318,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--layout", choices=("hybrid", "ep", "triple"), default="hybrid")
     parser.add_argument("--steps", type=int, default=102400, help="env steps for each trainer (whole updates)")
-    parser.add_argument("--env-config", default=str(ROOT / "configs" / "easy.yaml"),
+    parser.add_argument("--env-config", default=str(CONFIG_DIR / "easy.yaml"),
                         help="EnvConfig YAML ('' for the defaults); easy.yaml learns visibly within 100k steps")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="EnvConfig override, or train.KEY=VALUE for a TrainConfig field (repeatable)")

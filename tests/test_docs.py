@@ -1,13 +1,34 @@
-"""The README's defaults table and configs/default.yaml must match EnvConfig, the single source."""
+"""The README's defaults table and uav_marl/configs/default.yaml must match EnvConfig, the single
+source; the README's Python snippets run as written."""
 
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
+
 from uav_marl.config import EnvConfig, as_dict
+from uav_marl.configs import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
+README_SNIPPETS = re.findall(r"^```python\n(.*?)^```", (ROOT / "README.md").read_text(), flags=re.M | re.S)
+# A snippet with a placeholder such as ``MyDQN(...)`` is an illustration, not a program.
+RUNNABLE_SNIPPETS = [code for code in README_SNIPPETS if "(...)" not in code]
+
+
+def test_readme_has_runnable_snippets():
+    assert any("gymnasium.make(" in code for code in RUNNABLE_SNIPPETS)
+    assert any("uav_marl.parallel_env(" in code for code in RUNNABLE_SNIPPETS)
+
+
+@pytest.mark.parametrize("code", RUNNABLE_SNIPPETS, ids=lambda code: code.splitlines()[0])
+def test_readme_snippet_runs(code, tmp_path):
+    """Each in a fresh interpreter outside the checkout, as a reader would paste it."""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, f"README snippet failed:\n{code}\n{result.stderr}"
 
 
 def test_readme_defaults_table_matches_envconfig():
@@ -19,7 +40,7 @@ def test_readme_defaults_table_matches_envconfig():
 
 
 def test_default_yaml_is_the_envconfig_default():
-    assert EnvConfig.from_yaml(ROOT / "configs" / "default.yaml") == EnvConfig()
+    assert EnvConfig.from_yaml(CONFIG_DIR / "default.yaml") == EnvConfig()
 
 
 def test_model_doc_names_every_physics_function():

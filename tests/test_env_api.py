@@ -224,22 +224,29 @@ def test_rgb_array_and_ansi():
     assert uav_marl.parallel_env().render() is None
 
 
-def test_import_without_torch():
-    """``import uav_marl`` (and stepping the env) works where torch cannot be imported."""
+def test_import_without_torch_or_supersuit():
+    """``import uav_marl`` and every module of it (and stepping the env, also through gym_view)
+    works where neither torch nor SuperSuit can be imported."""
     code = (
         "import sys\n"
         "sys.modules['torch'] = None  # any 'import torch' now raises ImportError\n"
+        "sys.modules['supersuit'] = None\n"
         "import uav_marl, uav_marl.vector, uav_marl.baselines, uav_marl.evaluation, uav_marl.cli\n"
-        "import uav_marl.wrappers, uav_marl.uav_semcom_v0\n"
+        "import uav_marl.wrappers, uav_marl.gym_view, uav_marl.uav_semcom_v0\n"
         "env = uav_marl.parallel_env()\n"
         "env.reset(seed=0)\n"
         "env.step({a: env.action_space(a).sample() for a in env.agents})\n"
+        "central = uav_marl.gym_view.CentralisedEnv(flatten=True)\n"
+        "central.reset(seed=0)\n"
+        "central.step(central.action_space.sample())\n"
         "print('ok')\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"
-    # Where torch is installed, importing the package must still not pull it in.
-    code = "import sys, uav_marl, uav_marl.cli, uav_marl.baselines; assert 'torch' not in sys.modules; print('ok')"
+    # Where they are installed, importing the package must still not pull them in.
+    code = ("import sys, uav_marl, uav_marl.cli, uav_marl.baselines, uav_marl.gym_view, uav_marl.wrappers\n"
+            "assert 'torch' not in sys.modules and 'supersuit' not in sys.modules, sorted(sys.modules)\n"
+            "print('ok')")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

@@ -105,10 +105,10 @@ def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:
 
 def test_spec_schema_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
     path = tmp_path / "users.yaml"
-    path.write_text((ex.CONFIG_DIR / "users.yaml").read_text() + "\nbogus: 1\n")
+    path.write_text((ex.EXPERIMENT_DIR / "users.yaml").read_text() + "\nbogus: 1\n")
     with pytest.raises(ConfigError, match="bogus"):
         ex.load_experiment(path)
-    path.write_text((ex.CONFIG_DIR / "users.yaml").read_text().replace("num_users", "num_user"))
+    path.write_text((ex.EXPERIMENT_DIR / "users.yaml").read_text().replace("num_users", "num_user"))
     with pytest.raises(ConfigError, match="num_user"):
         ex.load_experiment(path)
     with pytest.raises(ConfigError, match="seeds"):

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,6 +13,20 @@ from gymnasium.utils.env_checker import check_env
 from uav_marl import parallel_env
 from uav_marl.gym_view import GYM_ID, CentralisedEnv
 from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, LAYOUTS, POWER_AGENT
+
+
+@pytest.mark.parametrize("env_id", [GYM_ID, f"uav_marl:{GYM_ID}"])
+def test_gymnasium_make_in_a_fresh_process(env_id):
+    """``import uav_marl`` alone registers the id (this process has imported gym_view already, so the
+    check runs in a new one); the ``module:id`` form works with no import at all."""
+    import_line = "" if env_id.startswith("uav_marl:") else "import uav_marl\n"
+    code = (f"import gymnasium\n{import_line}"
+            f"env = gymnasium.make({env_id!r}, layout='triple', flatten=True)\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "print(type(env.unwrapped).__name__, obs.shape)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split()[0] == "CentralisedEnv"
 
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))

@@ -15,9 +15,10 @@ import pytest
 import torch
 
 from uav_marl.cli import main as uav_main
+from uav_marl.configs import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--env-config", str(ROOT / "configs" / "easy.yaml"), "--set", "train.num_envs=4",
+TINY = ["--env-config", str(CONFIG_DIR / "easy.yaml"), "--set", "train.num_envs=4",
         "--set", "train.rollout_steps=8", "--set", "train.hidden_sizes=[16]", "--quiet"]
 
 

@@ -1,17 +1,17 @@
-"""TrainConfig: schema, YAML files under configs/train, budgets, unknown keys."""
+"""TrainConfig: schema, YAML files under uav_marl/configs/train, budgets, unknown keys."""
 
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import pytest
 import yaml
 
 from trainers.config import TrainConfig, build_configs, load_train_yaml, to_yaml
 from uav_marl.config import ConfigError, EnvConfig, as_dict
+from uav_marl.configs import CONFIG_DIR
 
-TRAIN_DIR = Path(__file__).resolve().parents[1] / "configs" / "train"
+TRAIN_DIR = CONFIG_DIR / "train"
 
 
 def test_every_field_is_documented():

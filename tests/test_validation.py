@@ -16,6 +16,7 @@ import uav_marl
 from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT, ConfigError, EnvConfig, UAVSemComVector
 from uav_marl.baselines import make_random
 from uav_marl.cli import main as cli_main
+from uav_marl.configs import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -284,7 +285,7 @@ def test_valid_configs_construct(n, m, lam, area, k, alpha):
     assert cfg.replace() == cfg
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", sorted(CONFIG_DIR.glob("*.yaml")), ids=lambda p: p.name)
 def test_yaml_configs_load(path):
     cfg = EnvConfig.from_yaml(path)
     assert isinstance(cfg, EnvConfig)

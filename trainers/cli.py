@@ -28,7 +28,7 @@ def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="uav-marl train",
         description="Train one PPO learner per agent in a shared rollout loop (Sec. IV of the paper). "
-                    "Hyperparameters: TrainConfig (configs/train/*.yaml); the system: EnvConfig.")
+                    "Hyperparameters: TrainConfig (uav_marl/configs/train/*.yaml); the system: EnvConfig.")
     p.add_argument("--agents", type=int, choices=(2, 3), default=None,
                    help="2: Hybrid Action (channel + continuous agent, default); 3: Triple PPO (adds power_agent)")
     p.add_argument("--power", choices=("learned", "equal"), default=None,
@@ -36,7 +36,7 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", choices=("hybrid", "ep", "triple"), default=None,
                    help="the layout directly (instead of --agents/--power)")
     p.add_argument("--config", help="train YAML: TrainConfig keys and an optional 'env' mapping or file")
-    p.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. configs/easy.yaml)")
+    p.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. uav_marl/configs/easy.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one EnvConfig field, or a TrainConfig field as train.KEY=VALUE (repeatable)")
     p.add_argument("--seed", type=int, default=None, help="one seed for torch, numpy and the env (default 0)")

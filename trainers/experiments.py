@@ -2,8 +2,9 @@
 
 An experiment is a grid of jobs, one per (method, setting, seed). Its schema is
 :class:`ExperimentSpec` (here, validated like every config of the project); its values live in
-``configs/experiments/NAME.yaml``, which may also hold ``env`` (EnvConfig overrides), ``train``
-(TrainConfig overrides for the learners) and a ``quick`` profile (the same keys, tiny budgets).
+``uav_marl/configs/experiments/NAME.yaml`` (shipped with the package), which may also hold ``env``
+(EnvConfig overrides), ``train`` (TrainConfig overrides for the learners) and a ``quick`` profile
+(the same keys, tiny budgets).
 
 Methods:
 
@@ -54,11 +55,12 @@ from uav_marl import physics
 from uav_marl.actions import best_model_scale
 from uav_marl.baselines import BASELINES
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml, spec, validate
+from uav_marl.configs import CONFIG_DIR
 from uav_marl.evaluation import mean_ci95, run_episodes
 from uav_marl.planning import mission_time_lower_bound_s
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG_DIR = ROOT / "configs" / "experiments"
+EXPERIMENT_DIR = CONFIG_DIR / "experiments"
 EXPERIMENTS = ("users", "datasize", "lambda", "training")
 
 RL_METHODS = ("hybrid", "ep", "triple")
@@ -101,7 +103,7 @@ _T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
 # Specification ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ExperimentSpec:
-    """What one experiment runs; every key of ``configs/experiments/NAME.yaml`` but env/train/quick."""
+    """What one experiment runs; every key of ``experiments/NAME.yaml`` but env/train/quick."""
 
     name: str = spec("users", "experiment name (the YAML file's stem)", choices=EXPERIMENTS)
     figure: str = spec("", "the paper's figure this regenerates, e.g. 'Fig. 4'")
@@ -118,10 +120,10 @@ class ExperimentSpec:
     seeds: int = spec(3, "seeds per (method, setting); reference methods need only one", low=1, high=1000)
     train_episodes: int = spec(1000, "training budget of each learner, in episodes", low=1)
     eval_episodes: int = spec(100, "evaluation episodes per job", low=1)
-    env_config: str = spec("configs/default.yaml", "EnvConfig YAML (relative to the repository root) "
-                           "that the env overrides apply to; '' for the defaults")
-    train_config: str = spec("configs/train/{method}.yaml", "TrainConfig YAML of each learner (relative to "
-                             "the repository root, '{method}' replaced by the method; its env entry is "
+    env_config: str = spec("default.yaml", "EnvConfig YAML (relative to the packaged uav_marl/configs/, or "
+                           "absolute) that the env overrides apply to; '' for the defaults")
+    train_config: str = spec("train/{method}.yaml", "TrainConfig YAML of each learner (relative to "
+                             "uav_marl/configs/, or absolute; '{method}' replaced by the method; its env entry is "
                              "ignored: the experiment's env rules); a missing file or '' means the "
                              "TrainConfig defaults")
     zoom_x: tuple[float, ...] = spec((), "sweeps: [low, high] x range of a zoomed-in inset (as in the "
@@ -167,7 +169,7 @@ class Experiment:
         """TrainConfig values of one learner: its train_config file, then the spec's train overrides."""
         values: dict[str, Any] = {}
         if self.spec.train_config:
-            path = ROOT / self.spec.train_config.format(method=method)
+            path = CONFIG_DIR / self.spec.train_config.format(method=method)
             if path.exists():
                 from trainers.config import load_train_yaml
 
@@ -193,14 +195,14 @@ def _merge(base: dict, profile: dict) -> dict:
 
 
 def load_experiment(name_or_path: str | Path, *, quick: bool = False, **overrides: Any) -> Experiment:
-    """Load ``configs/experiments/NAME.yaml`` (or a path), apply the quick profile and overrides.
+    """Load the packaged ``experiments/NAME.yaml`` (or a path), apply the quick profile and overrides.
 
     ``overrides`` are ExperimentSpec fields (``seeds``, ``train_episodes``, ``eval_episodes``, ...);
     ``None`` values are ignored. Unknown keys anywhere are ConfigErrors.
     """
     path = Path(name_or_path)
     if path.suffix not in (".yaml", ".yml"):
-        path = CONFIG_DIR / f"{name_or_path}.yaml"
+        path = EXPERIMENT_DIR / f"{name_or_path}.yaml"
     data = load_yaml(path)
     data.setdefault("name", path.stem)
     profile = data.pop("quick", None) or {}
@@ -220,7 +222,7 @@ def load_experiment(name_or_path: str | Path, *, quick: bool = False, **override
         experiment_spec = from_mapping(ExperimentSpec, data)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
-    base = load_yaml(ROOT / experiment_spec.env_config) if experiment_spec.env_config else {}
+    base = load_yaml(CONFIG_DIR / experiment_spec.env_config) if experiment_spec.env_config else {}
     try:
         env = from_mapping(EnvConfig, {**base, **env_values})
     except ConfigError as err:
@@ -900,7 +902,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, default=1, help="jobs run in parallel processes (default 1)")
     parser.add_argument("--quick", action="store_true", help="the spec's quick profile: tiny budgets, seconds")
     parser.add_argument("--out", default="results", help="results root; files go to OUT/NAME/ (default results)")
-    parser.add_argument("--config", help="an experiment YAML to use instead of configs/experiments/NAME.yaml")
+    parser.add_argument("--config", help="an experiment YAML to use instead of the packaged experiments/NAME.yaml")
     parser.add_argument("--plot-only", action="store_true", help="rebuild summary.csv and figure.png only")
     parser.add_argument("--dry-run", action="store_true", help="list the jobs and how many are pending")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -482,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="uav-marl train --backend rllib",
         description="Train one PPO policy per agent with Ray RLlib (new API stack, PettingZoo wrapper). "
-                    "Hyperparameters: TrainConfig (configs/train/*.yaml); the system: EnvConfig.")
+                    "Hyperparameters: TrainConfig (uav_marl/configs/train/*.yaml); the system: EnvConfig.")
     parser.add_argument("--agents", type=int, choices=(2, 3), default=None,
                         help="2: channel + continuous agents (Hybrid Action, default); 3: adds power_agent "
                              "(Triple PPO)")
@@ -504,7 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--episodes", type=int, help="budget in finished episodes")
     parser.add_argument("--seed", type=int, default=None, help="RLlib seed (modules, env runners' env seeds)")
     parser.add_argument("--config", help="train YAML: TrainConfig keys and an optional 'env' mapping or file")
-    parser.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. configs/easy.yaml)")
+    parser.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. uav_marl/configs/easy.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one EnvConfig field, or a TrainConfig field as train.KEY=VALUE (repeatable)")
     parser.add_argument("--num-envs", type=int, default=None,

@@ -26,7 +26,8 @@ would count the shared part once per agent.)
 info dict is the env's (the same for every agent), with ``mission_time_s`` and ``success`` at the
 last step.
 
-``gymnasium.make("uav_marl/UAVSemComCentral-v0", layout=..., flatten=...)`` builds it too.
+``gymnasium.make("uav_marl/UAVSemComCentral-v0", layout=..., flatten=...)`` builds it too, once
+``uav_marl`` is imported (or, without an import, ``gymnasium.make("uav_marl:uav_marl/UAVSemComCentral-v0")``).
 """
 
 from __future__ import annotations
@@ -155,9 +156,6 @@ def centralised_env(layout: str = "hybrid", config: EnvConfig | dict | None = No
 
 
 def register() -> None:
-    """Register :data:`GYM_ID` with gymnasium (done on import; idempotent)."""
+    """Register :data:`GYM_ID` with gymnasium (``import uav_marl`` does it; idempotent)."""
     if GYM_ID not in gym.registry:
         gym.register(id=GYM_ID, entry_point="uav_marl.gym_view:CentralisedEnv")
-
-
-register()

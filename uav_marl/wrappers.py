@@ -50,8 +50,6 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
-from supersuit.utils import agent_indicator as indicator_ops
-from supersuit.utils.action_transforms import homogenize_ops
 
 __all__ = ["HomogenizedParallelEnv", "box_to_index", "homogenize", "supersuit_vec_env"]
 
@@ -75,7 +73,14 @@ class HomogenizedParallelEnv(BaseParallelWrapper):
     """
 
     def __init__(self, env: ParallelEnv, agent_indicator: bool = True) -> None:
+        # Imported here, not at module level: importing uav_marl (and gym_view, which needs only
+        # box_to_index) must work without SuperSuit, which only the dev extra installs.
+        from supersuit.utils import agent_indicator as indicator_ops
+        from supersuit.utils.action_transforms import homogenize_ops
+
         super().__init__(env)
+        self._pad_observation = homogenize_ops.homogenize_observations
+        self._append_indicator = indicator_ops.change_observation
         self.agent_indicator = bool(agent_indicator)
         agents = list(env.possible_agents)
         obs_spaces = [env.observation_space(a) for a in agents]
@@ -151,10 +156,10 @@ class HomogenizedParallelEnv(BaseParallelWrapper):
 
     def transform_observation(self, agent: Any, observation: np.ndarray) -> np.ndarray:
         """Pad ``observation`` to the shared length and append the agent's one-hot id."""
-        padded = homogenize_ops.homogenize_observations(self._padded_obs_space, observation)
+        padded = self._pad_observation(self._padded_obs_space, observation)
         if self.agent_indicator:
-            padded = indicator_ops.change_observation(padded, self._padded_obs_space,
-                                                      (self._indicator_map[agent], len(self._indicator_map)))
+            padded = self._append_indicator(padded, self._padded_obs_space,
+                                            (self._indicator_map[agent], len(self._indicator_map)))
         return padded.astype(np.float32, copy=False)
 
     # ParallelEnv -------------------------------------------------------------------------------

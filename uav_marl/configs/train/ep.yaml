@@ -1,5 +1,5 @@
 # Equal Power benchmark: channel_agent + continuous_agent (eta, move), every user at P_max;
-# same hyperparameters. `uav-marl train --power equal` (or --config configs/train/ep.yaml).
+# same hyperparameters. `uav-marl train --power equal` (or --config uav_marl/configs/train/ep.yaml).
 # Every key is a TrainConfig field; unknown keys are errors.
 layout: ep  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple' (differs from the TrainConfig default)
 seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, inf)

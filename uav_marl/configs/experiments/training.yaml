@@ -8,12 +8,12 @@ seeds: 3
 train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
 curve_bin_episodes: 100
-env_config: configs/default.yaml
+env_config: default.yaml
 env:
   num_users: 5
   data_bits: 100.0e+6
   quality_weight: 0.5
-# The learners' TrainConfig is configs/train/METHOD.yaml with these values on top (pinned so that
+# The learners' TrainConfig is train/METHOD.yaml with these values on top (pinned so that
 # retuning the trainer's defaults for long runs does not silently change this figure's settings).
 train:
   num_envs: 32

@@ -1,5 +1,5 @@
 # Triple PPO benchmark: Hybrid Action plus a separate power_agent; same hyperparameters.
-# `uav-marl train --agents 3` (or --config configs/train/triple.yaml). Every key is a TrainConfig
+# `uav-marl train --agents 3` (or --config uav_marl/configs/train/triple.yaml). Every key is a TrainConfig
 # field; unknown keys are errors.
 layout: triple  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple' (differs from the TrainConfig default)
 seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, inf)

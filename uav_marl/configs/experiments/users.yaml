@@ -1,21 +1,21 @@
-# Fig. 5b: mission time vs data size per user (N = 8, lambda 0.5).
-# Near 200 Mb a greedy UAV already needs ~95 s of the 100 s T_max, so the sweep stops at 150 Mb.
-figure: Fig. 5b
-title: Mission time vs data size per user (N = 8, lambda = 0.5)
+# Fig. 4: mission time vs number of users N (data 100 Mb per user, lambda 0.5).
+# Keys are ExperimentSpec fields (trainers/experiments.py); unknown keys are errors.
+# env: EnvConfig overrides on top of env_config; train: TrainConfig overrides for the learners.
+figure: Fig. 4
+title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
 kind: sweep
-sweep_field: data_bits
-sweep_values: [25, 50, 100, 150]  # 100 Mb is Fig. 4's N = 8 point (its runs are reused)
-sweep_scale: 1.0e+6  # display values in Mb, field in bits
-sweep_label: Data size per user (Mb)
+sweep_field: num_users
+sweep_values: [4, 5, 6, 7, 8]
+sweep_label: Number of users N
 methods: [hybrid, ep, triple, greedy, hover, lower_bound]
 seeds: 3
 train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
-env_config: configs/default.yaml
+env_config: default.yaml
 env:
-  num_users: 8
+  data_bits: 100.0e+6
   quality_weight: 0.5
-# The learners' TrainConfig is configs/train/METHOD.yaml with these values on top (pinned so that
+# The learners' TrainConfig is train/METHOD.yaml with these values on top (pinned so that
 # retuning the trainer's defaults for long runs does not silently change this figure's settings).
 train:
   num_envs: 32
@@ -31,7 +31,7 @@ quick:
     num_minibatches: 2
     update_epochs: 1
     hidden_sizes: [16]
-  sweep_values: [25, 150]
+  sweep_values: [4, 8]
   seeds: 2
   train_episodes: 4
   eval_episodes: 4
