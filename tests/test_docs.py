@@ -3,6 +3,7 @@ source; the README's Python snippets run as written."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import subprocess
 import sys
@@ -27,6 +28,8 @@ def test_readme_has_runnable_snippets():
 @pytest.mark.parametrize("code", RUNNABLE_SNIPPETS, ids=lambda code: code.splitlines()[0])
 def test_readme_snippet_runs(code, tmp_path):
     """Each in a fresh interpreter outside the checkout, as a reader would paste it."""
+    if "from trainers" in code and importlib.util.find_spec("torch") is None:
+        pytest.skip("the trainers need the train extra (torch)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert result.returncode == 0, f"README snippet failed:\n{code}\n{result.stderr}"
 
@@ -43,9 +46,38 @@ def test_default_yaml_is_the_envconfig_default():
     assert EnvConfig.from_yaml(CONFIG_DIR / "default.yaml") == EnvConfig()
 
 
-def test_model_doc_names_every_physics_function():
+# `physics.noma_sinr`, `uav_marl.physics.reconstruction_quality`, `EnvConfig.max_move_m`, ...
+CODE_REFERENCE = re.compile(r"`(?:uav_marl\.)?((?:physics|vector|evaluation|baselines|planning|actions|EnvConfig"
+                            r"|UAVSemComVector)(?:\.\w+)+)`")
+
+
+def _resolve(dotted: str) -> object:
+    import importlib
+
+    import uav_marl
+
+    head, *rest = dotted.split(".")
+    # Lower case: a module of the package; capitalised: a class it exports.
+    target = importlib.import_module(f"uav_marl.{head}") if head.islower() else getattr(uav_marl, head)
+    for name in rest:
+        target = getattr(target, name)
+    return target
+
+
+def test_model_doc_code_references_exist_and_cover_physics():
+    """Every code name docs/model.md cites resolves to a real object, and the equation table cites every
+    public physics function as code (a renamed function would leave the doc pointing nowhere)."""
     from uav_marl import physics
 
     text = (ROOT / "docs" / "model.md").read_text()
-    missing = [name for name in physics.__all__ if name not in text]
-    assert not missing, f"docs/model.md does not mention {missing}"
+    references = set(CODE_REFERENCE.findall(text))
+    broken = []
+    for dotted in sorted(references):
+        try:
+            _resolve(dotted)
+        except AttributeError:
+            broken.append(dotted)
+    assert not broken, f"docs/model.md cites names that do not exist: {broken}"
+    cited = {dotted.split(".")[1] for dotted in references if dotted.startswith("physics.")}
+    missing = sorted(set(physics.__all__) - cited)
+    assert not missing, f"docs/model.md does not cite physics.{missing} as code"

@@ -206,6 +206,23 @@ def test_observation_normalisation():
     np.testing.assert_allclose(obs["channel_agent"][:n], info["remaining_bits"] / env.config.data_bits, rtol=1e-6)
 
 
+def test_rendered_frame_has_a_legend_of_its_colours():
+    from matplotlib.figure import Figure
+
+    from uav_marl.render import Snapshot, _draw
+
+    env = uav_marl.parallel_env(render_mode="rgb_array", num_channels=3)
+    env.reset(seed=0)
+    actions = {"channel_agent": np.array([1, 3, 3, 0, 1]), "continuous_agent": np.zeros(12, np.float32)}
+    env.step(actions)
+    snapshot = Snapshot.from_core(env.core, 0, env._trail, env._last_info)  # what env.render() draws
+    ax = Figure().add_subplot(1, 1, 1)
+    _draw(ax, snapshot)
+    labels = [text.get_text() for text in ax.get_legend().get_texts()]
+    assert labels[:4] == ["UAV", "UAV path", "user, all data left", "user, done"]
+    assert labels[4:] == ["uplink on channel 1", "uplink on channel 3"]
+
+
 def test_rgb_array_and_ansi():
     env = uav_marl.parallel_env(render_mode="rgb_array")
     env.reset(seed=0)

@@ -97,11 +97,7 @@ def _no_traceback(err: str) -> None:
 
 @pytest.mark.parametrize("damage", ["garbage", "truncated"])
 def test_corrupt_checkpoint_gives_a_clear_error(tmp_path, capsys, damage):
-    from trainers.config import TrainConfig
-    from trainers.loop import train
-    from uav_marl.config import EnvConfig
-    train(TrainConfig(num_envs=2, rollout_steps=4, steps=8, episodes=None, hidden_sizes=(8,)),
-          EnvConfig(ref_gain_db=-30.0), out_dir=tmp_path)
+    _tiny_run(tmp_path)
     ckpt = tmp_path / "checkpoint.pt"
     data = ckpt.read_bytes()
     ckpt.write_bytes(b"\x00not a checkpoint" * 10 if damage == "garbage" else data[: len(data) // 2])
@@ -124,6 +120,54 @@ def test_incompatible_checkpoint_gives_a_clear_error(tmp_path, capsys):
     _no_traceback(err)
     assert uav_main(["evaluate", str(tmp_path / "missing")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_resume_without_a_checkpoint_is_an_error(tmp_path, capsys):
+    """A mistyped --out with --resume must stop, not start a fresh full run there."""
+    missing = tmp_path / "typo"
+    with pytest.raises(SystemExit) as exit_info:
+        uav_main(["train", "--resume", "--out", str(missing), "--steps", "64"])
+    assert exit_info.value.code == 2
+    assert f"--resume: no checkpoint.pt in {missing}" in capsys.readouterr().err
+    assert not missing.exists()
+
+
+def _tiny_run(out: Path) -> None:
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+    from uav_marl.config import EnvConfig
+
+    train(TrainConfig(num_envs=2, rollout_steps=4, steps=8, episodes=None, hidden_sizes=(8,)),
+          EnvConfig(ref_gain_db=-30.0), out_dir=out)
+
+
+def test_evaluate_does_not_overwrite_an_earlier_evaluation(tmp_path, capsys):
+    _tiny_run(tmp_path)
+    report = tmp_path / "evaluation.json"
+    assert uav_main(["evaluate", str(tmp_path), "--episodes", "2", "--json"]) == 0
+    first = report.read_text()
+    assert json.loads(first)["episodes"] == 2
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        uav_main(["evaluate", str(tmp_path), "--episodes", "3"])
+    assert exit_info.value.code == 2
+    assert "evaluation.json exists" in capsys.readouterr().err
+    assert report.read_text() == first
+    assert uav_main(["evaluate", str(tmp_path), "--episodes", "3", "--overwrite", "--json"]) == 0
+    assert json.loads(report.read_text())["episodes"] == 3
+    other = tmp_path / "other.json"
+    assert uav_main(["evaluate", str(tmp_path), "--episodes", "2", "--output", str(other), "--json"]) == 0
+    assert json.loads(other.read_text())["episodes"] == 2
+
+
+@pytest.mark.parametrize("content", [b"just some text\n", b"x: 1\n" * 50, b""])
+def test_a_file_that_is_not_a_checkpoint_gives_one_line(tmp_path, capsys, content):
+    path = tmp_path / "model.pt"
+    path.write_bytes(content)
+    assert uav_main(["evaluate", str(path), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines() == [f"checkpoint error: cannot read checkpoint {path}: not a checkpoint file (torch "
+                                f"checkpoints are zip archives; this one is corrupt or another kind of file)"]
 
 
 @pytest.mark.parametrize("content, message", [

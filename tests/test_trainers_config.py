@@ -14,9 +14,17 @@ from uav_marl.configs import CONFIG_DIR
 TRAIN_DIR = CONFIG_DIR / "train"
 
 
-def test_every_field_is_documented():
-    for f in dataclasses.fields(TrainConfig):
-        assert len(f.metadata.get("doc", "")) > 10, f.name
+def test_every_field_has_its_own_doc_beside_it_in_the_yaml():
+    """Users read the field docs as the comments of uav_marl/configs/train/*.yaml: each field needs a
+    description of its own (not empty, not one shared by another field) on its line there."""
+    docs = {f.name: f.metadata.get("doc", "") for f in dataclasses.fields(TrainConfig)}
+    assert not [name for name, doc in docs.items() if not doc.strip()], "fields without a doc"
+    shared = sorted(doc for doc in set(docs.values()) if list(docs.values()).count(doc) > 1)
+    assert not shared, f"docs used by more than one field: {shared}"
+    lines = {line.split(":")[0]: line for line in (TRAIN_DIR / "hybrid.yaml").read_text().splitlines()
+             if line and not line.startswith("#")}
+    for name, doc in docs.items():
+        assert f"  # {doc}; allowed" in lines[name], name
 
 
 @pytest.mark.parametrize("name", ["hybrid", "triple", "ep"])

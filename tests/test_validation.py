@@ -385,6 +385,35 @@ def test_cli_baseline_greedy_subprocess():
     assert "num_users" in bad.stderr and "[1, 16]" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_cli_help_version_and_unknown_command(capsys):
+    from importlib.metadata import version
+
+    from uav_marl.cli import COMMANDS
+
+    assert cli_main(["--help"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""
+    for name, description in COMMANDS.items():
+        assert f"  {name:<11} {description}" in captured.out.splitlines()
+    assert cli_main(["--version"]) == 0
+    assert capsys.readouterr().out == f"uav-marl {uav_marl.__version__}\n"
+    assert uav_marl.__version__ == version("uav-marl")  # the installed metadata reads the same source
+    assert cli_main(["tran"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.splitlines()[0] == "uav-marl: unknown command 'tran' (did you mean train?)"
+
+
+def test_unknown_key_suggests_the_closest_field(capsys):
+    assert cli_main(["baseline", "greedy", "--episodes", "1", "--set", "num_user=3"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1
+    assert err.startswith("config error: unknown EnvConfig key(s): num_user (did you mean num_users?); allowed")
+    with pytest.raises(ConfigError) as info:
+        EnvConfig.from_yaml(CONFIG_DIR / "default.yaml", zzzz=1)
+    assert "zzzz;" in str(info.value) and "did you mean" not in str(info.value)
+
+
 def test_cli_errors_in_process(capsys, tmp_path):
     assert cli_main(["baseline", "greedy", "--episodes", "1", "--set", "bogus=1"]) == 2
     assert "bogus" in capsys.readouterr().err

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -98,12 +99,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if file is None:
         raise CheckpointError(f"no checkpoint at {path} (expected a run directory holding {CHECKPOINT_NAME} "
                               f"or a checkpoint file)")
+    # torch.save writes a zip archive; anything else would get torch's long unpickling advice.
+    if not zipfile.is_zipfile(file):
+        raise CheckpointError(f"cannot read checkpoint {file}: not a checkpoint file (torch checkpoints are zip "
+                              f"archives; this one is corrupt or another kind of file)")
     try:
         payload = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(f"cannot read checkpoint {file}: it is corrupt, truncated or not a uav-marl "
-                              f"checkpoint ({type(err).__name__}: {reason[:200]})") from None
+        raise CheckpointError(f"cannot read checkpoint {file}: it is corrupt, truncated or holds more than "
+                              f"tensors and plain containers ({type(err).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{file} is not a uav-marl native checkpoint (format {FORMAT!r} expected)")
     if payload.get("version") != VERSION:

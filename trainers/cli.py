@@ -113,13 +113,13 @@ def train_main(argv: Sequence[str]) -> int:
     from trainers import loop
 
     out = Path(args.out) if args.out else None
-    checkpoint = None
     if args.resume:
         if out is None:
             parser.error("--resume needs --out RUN_DIR (the run to continue)")
-        if (out / CHECKPOINT_NAME).exists():
-            checkpoint = load_checkpoint(out)
-    if checkpoint is not None:
+        # A mistyped RUN_DIR must not quietly start a fresh full-budget run.
+        if not (out / CHECKPOINT_NAME).exists():
+            parser.error(f"--resume: no {CHECKPOINT_NAME} in {out}; check the path, or drop --resume to start anew")
+        checkpoint = load_checkpoint(out)
         explicit = _explicit_config_flags(args)
         if explicit:
             parser.error(f"--resume continues the run with its own configuration; drop {', '.join(explicit)} "
@@ -137,11 +137,9 @@ def train_main(argv: Sequence[str]) -> int:
             out = Path("runs") / f"{train_config.layout}_s{train_config.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
         elif (out / CHECKPOINT_NAME).exists():
             parser.error(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-        elif args.resume:
-            print(f"no checkpoint in {out} yet: starting the run from the beginning", file=sys.stderr)
 
     start = time.perf_counter()
-    result = loop.train(train_config, env_config, out_dir=out, resume=checkpoint is not None,
+    result = loop.train(train_config, env_config, out_dir=out, resume=args.resume,
                         progress=not args.quiet)
     wall = time.perf_counter() - start
     times = result.history["mission_time_s"][-100:]
@@ -162,13 +160,15 @@ def evaluate_parser() -> argparse.ArgumentParser:
                                 description="Evaluate a trained run (or checkpoint), the greedy baseline and the "
                                             "planner on the same episodes; prints a summary and writes JSON.")
     p.add_argument("path", metavar="RUN_DIR_OR_CHECKPOINT")
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=100,
+                   help="evaluation episodes, the same seeded ones for the policy and the baselines (default 100)")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded with seed + i (every policy)")
     p.add_argument("--deterministic", action="store_true",
                    help="act with the mode of each policy (default: sample from it)")
     p.add_argument("--render", metavar="OUT.png", help="draw the first episode's trajectory into a PNG file")
     p.add_argument("--output", metavar="FILE.json",
                    help="where to write the JSON (default: evaluation.json in the run directory)")
+    p.add_argument("--overwrite", action="store_true", help="replace the JSON file if it exists")
     p.add_argument("--json", action="store_true", help="print the JSON instead of the summary lines")
     return p
 
@@ -228,6 +228,10 @@ def evaluate_main(argv: Sequence[str]) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
+    target = Path(args.path)
+    output = Path(args.output) if args.output else (target if target.is_dir() else target.parent) / "evaluation.json"
+    if output.exists() and not args.overwrite:
+        parser.error(f"{output} exists (an earlier evaluation); pass --overwrite to replace it or --output FILE.json")
     policy, env_config, layout, kind = load_policy(args.path, args.deterministic, args.seed)
     trained = run_episodes(policy, env_config, layout, args.episodes, args.seed)
     references = paired_references(trained, env_config, layout, args.episodes, args.seed)
@@ -237,11 +241,6 @@ def evaluate_main(argv: Sequence[str]) -> int:
         **{key: value for key, value in references.items() if key != "references"},
         "env_config": as_dict(env_config),
     }
-    target = Path(args.path)
-    if args.output:
-        output = Path(args.output)
-    else:
-        output = (target if target.is_dir() else target.parent) / "evaluation.json"
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(report, indent=2) + "\n")
     if args.render:

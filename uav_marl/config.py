@@ -9,6 +9,7 @@ keys and values of the wrong type. The same machinery serves the trainers' ``Tra
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import types
 import typing
@@ -138,6 +139,12 @@ def validate(config: Any) -> None:
         _check_value(f.name, coerced, f.metadata)
 
 
+def _with_suggestion(key: str, names: set[str]) -> str:
+    """``key`` followed by the closest allowed name, if one is close: a typo names its fix."""
+    close = difflib.get_close_matches(str(key), sorted(names), n=1)
+    return f"{key} (did you mean {close[0]}?)" if close else str(key)
+
+
 def from_mapping(cls: type[T], mapping: dict | None, **overrides: Any) -> T:
     """Build ``cls`` from a mapping plus keyword overrides; unknown keys raise ConfigError."""
     values = dict(mapping or {})
@@ -145,7 +152,7 @@ def from_mapping(cls: type[T], mapping: dict | None, **overrides: Any) -> T:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise ConfigError(f"unknown {cls.__name__} key(s): {', '.join(unknown)}; "
+        raise ConfigError(f"unknown {cls.__name__} key(s): {', '.join(_with_suggestion(k, names) for k in unknown)}; "
                           f"allowed keys: {', '.join(sorted(names))}")
     return cls(**values)
 

@@ -66,14 +66,35 @@ def _draw(ax: Any, snap: Snapshot) -> None:
     ax.set_title(f"t = {snap.time_s:.0f} s")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
+    channels = [] if snap.info is None else sorted({int(c) for c in snap.info["channel"] if c > 0})
+    ax.legend(handles=legend_handles(channels), loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small",
+              frameon=False)
+
+
+def legend_handles(channels: list[int]) -> list[Any]:
+    """What the colours mean: the UAV and its path, users by data left, one line per channel in use."""
+    from matplotlib import colormaps
+    from matplotlib.lines import Line2D
+
+    scale = colormaps["RdYlGn_r"]
+    handles = [Line2D([], [], marker="^", color="black", linestyle="", markersize=9, label="UAV"),
+               Line2D([], [], color="black", linewidth=1, label="UAV path"),
+               Line2D([], [], marker="o", color=scale(1.0), markeredgecolor="black", linestyle="",
+                      label="user, all data left"),
+               Line2D([], [], marker="o", color=scale(0.0), markeredgecolor="black", linestyle="",
+                      label="user, done")]
+    handles += [Line2D([], [], color=CHANNEL_COLOURS[(m - 1) % len(CHANNEL_COLOURS)], linewidth=1.5,
+                       label=f"uplink on channel {m}") for m in channels]
+    return handles
 
 
 def rgb_array(snap: Snapshot) -> np.ndarray:
-    """(H, W, 3) uint8 image: area, users coloured by remaining data, UAV path and channel links."""
+    """(H, W, 3) uint8 image: area, users coloured by remaining data, UAV path and channel links, and a
+    legend of those colours."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(4, 4), dpi=80)
+    fig = Figure(figsize=(6, 4), dpi=80)  # the legend sits right of the area
     canvas = FigureCanvasAgg(fig)
     _draw(fig.add_subplot(1, 1, 1), snap)
     fig.tight_layout()
@@ -88,7 +109,7 @@ class HumanWindow:
         import matplotlib.pyplot as plt
 
         self._plt = plt
-        self._fig, self._ax = plt.subplots(figsize=(5, 5))
+        self._fig, self._ax = plt.subplots(figsize=(7, 5))
 
     def show(self, snap: Snapshot) -> None:
         _draw(self._ax, snap)
