@@ -51,7 +51,8 @@ def test_budget_and_envs_per_runner():
     assert rllib.envs_per_runner(train, 0) == train.num_envs and rllib.envs_per_runner(train, 3) == train.num_envs // 3
 
 
-@pytest.mark.parametrize("override", ["train.clip_vloss=true", "train.target_kl=0.02", "train.norm_adv=false"])
+@pytest.mark.parametrize("override", ["train.clip_vloss=true", "train.target_kl=0.02", "train.norm_adv=false",
+                                      "train.utility_advantage=true", "train.potential_shaping=10"])
 def test_unsupported_options_are_config_errors(override, capsys):
     train, _ = rllib.configs_from_args(None, [override])
     with pytest.raises(ConfigError, match="rllib backend"):

@@ -163,3 +163,47 @@ def test_a_custom_learner_replaces_one_agent(tmp_path):
     assert stats["mission_time_s"].shape == (2,)
     with pytest.raises(ValueError, match="unknown agent"):
         train(tiny(), EASY, learners={"power_agent": custom})
+
+
+class Hovering(RoundRobinChannels):
+    """A continuous-agent stand-in: mid-range eta and power, no move (its rewards are ignored)."""
+
+    def __init__(self, dim):
+        self.dim = dim
+
+    def act(self, obs):
+        return np.zeros((obs.shape[0], self.dim), dtype=np.float32)
+
+
+class RewardRecorder(RoundRobinChannels):
+    """Round-robin channels that keep every reward the loop hands over, per copy."""
+
+    def __init__(self, num_users, num_channels):
+        super().__init__(num_users, num_channels)
+        self.rewards, self.dones = [], []
+
+    def observe(self, reward, terminated, truncated, final_obs):
+        self.rewards.append(np.array(reward))
+        self.dones.append(np.asarray(terminated) | np.asarray(truncated))
+
+
+@pytest.mark.parametrize("env", [EASY, EnvConfig(max_time_s=4.0)], ids=["terminated", "truncated"])
+def test_potential_shaping_adds_a_telescoping_sum_over_each_episode(env):
+    """With gamma = 1 the shaping of a whole episode sums to -Phi(s_0) = coef (all data left at the
+    start, Phi = 0 at the end), whether the episode completes or hits T_max; logs keep env rewards."""
+    coef = 7.0
+    plain, shaped = (RewardRecorder(env.num_users, env.num_channels) for _ in range(2))
+    results = [train(tiny(gamma=1.0, potential_shaping=k), env,
+                     learners={"channel_agent": learner, "continuous_agent": Hovering(2 * env.num_users + 2)})
+               for k, learner in ((0.0, plain), (coef, shaped))]
+    np.testing.assert_array_equal(results[0].history["return/channel_agent"],
+                                  results[1].history["return/channel_agent"])
+    extra = np.array(shaped.rewards) - np.array(plain.rewards)  # (slots, B)
+    dones = np.array(plain.dones)
+    finished = 0
+    for copy in range(extra.shape[1]):
+        ends = np.flatnonzero(dones[:, copy])
+        for start, end in zip(np.r_[0, ends[:-1] + 1], ends, strict=True):
+            assert extra[start:end + 1, copy].sum() == pytest.approx(coef)
+            finished += 1
+    assert finished > 0

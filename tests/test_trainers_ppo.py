@@ -178,3 +178,77 @@ def test_without_truncation_bootstrap_t_max_ends_the_task():
     learner.observe(np.array([-1.0, -2.0]), np.array([False, False]), np.array([True, False]), None)
     assert learner._rewards[0].tolist() == [-0.5, -1.0]
     assert learner._dones[0].tolist() == [1.0, 0.0]
+
+
+def test_gaussian_log_prob_dims_are_the_per_dimension_normal_densities():
+    mean, log_std = torch.tensor([[0.5, -1.0, 0.2]]), torch.tensor([LN2, 0.0, -1.0])
+    x = torch.tensor([[1.5, 0.0, 0.1]])
+    dims = DiagGaussianDist(mean, log_std).log_prob_dims(x)
+    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(x)
+    assert torch.allclose(dims, ref)
+    assert DiagGaussianDist(mean, log_std).log_prob(x).item() == pytest.approx(dims.sum().item())
+
+
+def test_utility_advantage_steers_eta_through_the_noise_of_the_other_returns():
+    """A bandit: eta dims (0, 1) are paid -(a - 0.6)^2 through the utility only; the main reward is
+    large noise. With utility_dims the eta means move to 0.6; the other dimension stays unbiased."""
+    config = TrainConfig(num_envs=64, rollout_steps=8, hidden_sizes=(16,), learning_rate=3e-3, anneal_lr=False,
+                         log_std_init=-1.0)
+    space = spaces.Box(-1, 1, (3,), np.float32)
+    learner = PPOLearner(spaces.Box(-1, 1, (2,), np.float32), space, config, seed=0, utility_dims=2)
+    rng = np.random.default_rng(0)
+    obs = np.zeros((64, 2), np.float32)
+    for _ in range(40):
+        for _ in range(8):
+            action = learner.act(obs)
+            utility = -((action[:, :2] - 0.6) ** 2)
+            learner.observe_utility(np.ones((64, 2)), utility)
+            learner.observe(rng.normal(0.0, 30.0, 64) + utility.sum(-1), np.zeros(64, bool), np.zeros(64, bool))
+        learner.update(obs)
+    eta_mean = learner.predict(obs[:1])[0]
+    assert np.all(np.abs(eta_mean[:2] - 0.6) < 0.1), eta_mean
+    state = learner.state_dict()
+    assert "utility_critic" in state
+    other = PPOLearner(spaces.Box(-1, 1, (2,), np.float32), space, config, seed=0, utility_dims=2)
+    other.load_state_dict(state)
+    assert np.array_equal(other.predict(obs[:3]), learner.predict(obs[:3]))
+
+
+def test_utility_dims_need_a_box_with_more_dimensions():
+    with pytest.raises(ValueError, match="utility_dims"):
+        PPOLearner(spaces.Box(-1, 1, (2,), np.float32), spaces.MultiDiscrete([3, 3]), TrainConfig(), utility_dims=2)
+    with pytest.raises(ValueError, match="utility_dims"):
+        PPOLearner(spaces.Box(-1, 1, (2,), np.float32), spaces.Box(-1, 1, (2,), np.float32), TrainConfig(),
+                   utility_dims=2)
+
+
+def test_running_mean_var_equals_the_statistics_of_all_batches_seen():
+    from trainers.ppo import RunningMeanVar
+
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 0.05, (n, 4)) for n in (7, 64, 1, 30)]
+    stats = RunningMeanVar(4)
+    for batch in batches:
+        stats.update(batch)
+    everything = np.concatenate(batches)
+    np.testing.assert_allclose(stats.mean, everything.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(stats.var, everything.var(axis=0), rtol=1e-9)
+    normalised = stats.normalise(torch.as_tensor(everything, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(normalised.std(axis=0), 1.0, rtol=1e-3)
+
+
+def test_normalised_learner_keeps_its_statistics_in_the_state_dict():
+    space = spaces.Box(-1, 1, (2,), np.float32)
+    learner = _learner(space, normalize_obs=True)
+    rng = np.random.default_rng(1)
+    for _ in range(2):
+        learner.act(rng.normal(0.5, 0.01, (2, 3)).astype(np.float32))
+        learner.observe(rng.normal(size=2), np.zeros(2, bool), np.zeros(2, bool))
+    learner.update(np.zeros((2, 3), np.float32))
+    other = _learner(space, normalize_obs=True)
+    other.load_state_dict(learner.state_dict())
+    obs = rng.normal(0.5, 0.01, (5, 3)).astype(np.float32)
+    assert np.array_equal(other.predict(obs), learner.predict(obs))
+    before = learner.obs_stats.count
+    learner.predict(obs)
+    assert learner.obs_stats.count == before  # predict does not update the statistics

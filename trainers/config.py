@@ -73,6 +73,14 @@ class TrainConfig:
     bootstrap_truncation: bool = _spec(False, "true: a copy truncated at T_max bootstraps r + gamma V(final_obs); "
                                        "false (default): T_max ends the task, as its fail_penalty says (see "
                                        "docs/training.md: bootstrapping there traps the learners)")
+    normalize_obs: bool = _spec(False, "standardise each learner's observations by running mean and variance "
+                                "(kept in checkpoints; frozen in predict)")
+    utility_advantage: bool = _spec(False, "the continuous agent's eta dimensions learn from their own advantage, "
+                                    "w_n (u_n - V_u,n(s)) of the utility part of the reward (eta changes nothing "
+                                    "else); the other dimensions from the full reward's GAE (docs/training.md)")
+    potential_shaping: float = _spec(0.0, "coef of the potential Phi(s) = -coef mean_n (U_res,n/U)^2 whose "
+                                     "shaping gamma Phi(s') - Phi(s) every learner adds to its reward (0 = off); "
+                                     "policy-invariant, dense (docs/training.md); reward units", low=0)
     reward_scale: float = _spec(0.1, "rewards are multiplied by this before learning (returns of ~-40..-200 "
                                 "become ~-4..-20); logs keep the env's units", low=0, low_open=True)
 

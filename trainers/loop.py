@@ -42,7 +42,7 @@ from trainers.learner import Learner
 from trainers.ppo import PPOLearner
 from uav_marl.actions import Policy
 from uav_marl.config import EnvConfig, as_dict, from_mapping
-from uav_marl.vector import UAVSemComVector
+from uav_marl.vector import CONTINUOUS_AGENT, UAVSemComVector
 
 # Fields that may differ between a checkpoint and the run resuming it.
 RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every")
@@ -84,9 +84,27 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
         if agent in custom:
             learners[agent] = custom[agent]
         else:
+            # The first N entries of the continuous action are the model scales eta_n.
+            utility_dims = env_config.num_users if train_config.utility_advantage and agent == CONTINUOUS_AGENT else 0
             learners[agent] = PPOLearner(probe.observation_space(agent), probe.action_space(agent),
-                                         train_config, seed=learner_seed)
+                                         train_config, seed=learner_seed, utility_dims=utility_dims)
     return learners
+
+
+def potential_shaping(remaining_before: np.ndarray, remaining_after: np.ndarray, done: np.ndarray,
+                      data_bits: float, coef: float, gamma: float) -> np.ndarray:
+    """(B,) potential-based shaping gamma Phi(s') - Phi(s) added to every learner's reward.
+
+    Phi(s) = -coef mean_n (U_res,n / U)^2, and Phi = 0 once an episode ends (terminated or
+    truncated), so the shaping sums to the constant -Phi(s_0) over any episode (gamma = 1) and
+    does not change which policies are optimal (Ng, Harada and Russell, 1999). Its per-slot value is
+    about (2 coef / N) sum_n (U_res,n / U) (delivered_n / U): the planner's MaxWeight objective, a
+    dense signal where the time penalty alone says little about a slot's channel choice.
+    """
+    def potential(remaining: np.ndarray) -> np.ndarray:
+        return -coef * np.mean((remaining / data_bits) ** 2, axis=-1)
+
+    return gamma * np.where(done, 0.0, potential(remaining_after)) - potential(remaining_before)
 
 
 def make_policy(learners: Mapping[str, Learner], deterministic: bool = True, seed: int = 0) -> Policy:
@@ -347,10 +365,17 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
             new_episode_rows: list[list[Any]] = []
             for _ in range(cfg.rollout_steps):
                 actions = {a: learner_objs[a].act(obs[a]) for a in agents}
+                remaining_before = sim.remaining_bits
                 obs, rewards, terminated, truncated, info = sim.step(actions)
                 final_obs = info.get("final_obs")
+                shaping = 0.0
+                if cfg.potential_shaping > 0.0:
+                    shaping = potential_shaping(remaining_before, info["remaining_bits"], info["done"],
+                                                env_config.data_bits, cfg.potential_shaping, cfg.gamma)
                 for a in agents:
-                    learner_objs[a].observe(rewards[a], terminated, truncated,
+                    if getattr(learner_objs[a], "utility_dims", 0):
+                        learner_objs[a].observe_utility(info["utility_weight"], info["user_utility"])
+                    learner_objs[a].observe(rewards[a] + shaping, terminated, truncated,
                                             None if final_obs is None else final_obs[a])
                     ep_return[a] += rewards[a]
                 global_step += cfg.num_envs

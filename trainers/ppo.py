@@ -94,8 +94,12 @@ class DiagGaussianDist:
         self.log_std = log_std.expand_as(mean)
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
+        return self.log_prob_dims(action).sum(-1)
+
+    def log_prob_dims(self, action: torch.Tensor) -> torch.Tensor:
+        """(..., D) log-density of each dimension (they are independent)."""
         z = (action - self.mean) * torch.exp(-self.log_std)
-        return (-0.5 * z * z - self.log_std - _HALF_LOG_2PI).sum(-1)
+        return -0.5 * z * z - self.log_std - _HALF_LOG_2PI
 
     def entropy(self) -> torch.Tensor:
         return (0.5 + _HALF_LOG_2PI + self.log_std).sum(-1)
@@ -175,13 +179,17 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    def __init__(self, obs_dim: int, config: TrainConfig) -> None:
+    """MLP value estimate: (...,) for one output, (..., outputs) for several."""
+
+    def __init__(self, obs_dim: int, config: TrainConfig, outputs: int = 1) -> None:
         super().__init__()
         self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
-        self.head = layer_init(nn.Linear(width, 1), 1.0)
+        self.head = layer_init(nn.Linear(width, outputs), 1.0)
+        self.outputs = outputs
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.head(self.body(obs)).squeeze(-1)
+        out = self.head(self.body(obs))
+        return out.squeeze(-1) if self.outputs == 1 else out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,6 +219,48 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
     return advantages, advantages + values
 
 
+class RunningMeanVar:
+    """Running mean and variance of observations (parallel-batch update of Chan et al.), float64.
+
+    ``normalise`` maps x to (x - mean) / sqrt(var + 1e-8), clipped to [-10, 10]: the fading part of
+    the CNR observation varies by a few hundredths around its mean, which this makes O(1).
+    """
+
+    def __init__(self, dim: int) -> None:
+        self.mean = np.zeros(dim)
+        self.var = np.ones(dim)
+        self.count = 0.0
+
+    def update(self, batch: np.ndarray) -> None:
+        batch_mean, batch_var, batch_count = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
+        if self.count == 0.0:
+            self.mean, self.var, self.count = batch_mean, batch_var, float(batch_count)
+            return
+        total = self.count + batch_count
+        delta = batch_mean - self.mean
+        self.mean = self.mean + delta * batch_count / total
+        pooled = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
+        self.var = pooled / total
+        self.count = total
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        scale = torch.as_tensor(1.0 / np.sqrt(self.var + 1e-8), dtype=torch.float32)
+        return torch.clamp((obs - torch.as_tensor(self.mean, dtype=torch.float32)) * scale, -10.0, 10.0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"mean": torch.as_tensor(self.mean), "var": torch.as_tensor(self.var), "count": float(self.count)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.mean = state["mean"].numpy().astype(np.float64)
+        self.var = state["var"].numpy().astype(np.float64)
+        self.count = float(state["count"])
+
+
+def clipped_surrogate(ratio: torch.Tensor, advantage: torch.Tensor, clip_coef: float) -> torch.Tensor:
+    """PPO's clipped policy loss, mean over all entries: max(-A r, -A clip(r, 1 - eps, 1 + eps))."""
+    return torch.max(-advantage * ratio, -advantage * torch.clamp(ratio, 1.0 - clip_coef, 1.0 + clip_coef)).mean()
+
+
 # ---------------------------------------------------------------------------------------------
 # The learner
 # ---------------------------------------------------------------------------------------------
@@ -226,21 +276,33 @@ class PPOLearner:
     """
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Space, config: TrainConfig,
-                 seed: int = 0) -> None:
+                 seed: int = 0, utility_dims: int = 0) -> None:
         self.config = config
         self.action_space = action_space
         self.obs_dim = int(np.prod(observation_space.shape))
         self.actor = Actor(self.obs_dim, action_space, config)
         self.critic = Critic(self.obs_dim, config)
-        self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
-                                          lr=config.learning_rate, eps=config.adam_eps)
-        self.generator = torch.Generator().manual_seed(int(seed))
         self.is_box = isinstance(action_space, spaces.Box)
+        if utility_dims and not (self.is_box and 0 < utility_dims < int(action_space.shape[0])):
+            raise ValueError(f"utility_dims: {utility_dims} needs a Box action with more than that many dimensions")
+        self.utility_dims = int(utility_dims)
+        params = list(self.actor.parameters()) + list(self.critic.parameters())
+        if self.utility_dims:
+            self.utility_critic = Critic(self.obs_dim, config, outputs=self.utility_dims)
+            params += list(self.utility_critic.parameters())
+        self.optimizer = torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_eps)
+        self.generator = torch.Generator().manual_seed(int(seed))
         if self.is_box:
             self._low = torch.as_tensor(action_space.low, dtype=torch.float32)
             self._high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        self.obs_stats = RunningMeanVar(self.obs_dim) if config.normalize_obs else None
         self.num_updates = 0
         self._reset_buffer()
+
+    def _input(self, obs: np.ndarray) -> torch.Tensor:
+        """The network input: the observation, standardised by the running statistics if enabled."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        return obs_t if self.obs_stats is None else self.obs_stats.normalise(obs_t)
 
     # Rollout ---------------------------------------------------------------------------------
     def _reset_buffer(self) -> None:
@@ -250,6 +312,7 @@ class PPOLearner:
         self._values: list[torch.Tensor] = []
         self._rewards: list[torch.Tensor] = []
         self._dones: list[torch.Tensor] = []
+        self._utility: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (weight, value, utility)
 
     def _to_env(self, action: torch.Tensor) -> np.ndarray:
         if self.is_box:
@@ -260,14 +323,25 @@ class PPOLearner:
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Sample exploratory actions for (B, obs) observations and remember them for the update."""
-        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        if self.obs_stats is not None:
+            self.obs_stats.update(np.asarray(obs, dtype=np.float64).reshape(-1, self.obs_dim))
+        obs_t = self._input(obs)
         dist = self.actor(obs_t)
         action = dist.sample(self.generator)
         self._obs.append(obs_t)
         self._actions.append(action)
-        self._logp.append(dist.log_prob(action))
+        self._logp.append(dist.log_prob_dims(action) if self.utility_dims else dist.log_prob(action))
         self._values.append(self.critic(obs_t))
         return self._to_env(action)
+
+    @torch.no_grad()
+    def observe_utility(self, weight: np.ndarray, user_utility: np.ndarray, obs: torch.Tensor | None = None) -> None:
+        """Record the utility part of the last step's reward, per user: r_u = sum_n weight_n utility_n
+        (the env's ``utility_weight`` and ``user_utility`` infos, (B, utility_dims) each). Called before
+        :meth:`observe` by the loop when ``utility_dims`` is set."""
+        obs_t = self._obs[-1] if obs is None else obs
+        self._utility.append((torch.as_tensor(weight, dtype=torch.float32), self.utility_critic(obs_t),
+                              torch.as_tensor(user_utility, dtype=torch.float32)))
 
     @torch.no_grad()
     def observe(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
@@ -281,7 +355,7 @@ class PPOLearner:
             if final_obs is None:
                 raise ValueError("observe: truncated copies need their final_obs to bootstrap from")
             idx = torch.as_tensor(np.flatnonzero(truncated))
-            final_t = torch.as_tensor(np.asarray(final_obs)[truncated], dtype=torch.float32)
+            final_t = self._input(np.asarray(final_obs)[truncated])
             reward_t[idx] += cfg.gamma * self.critic(final_t)
         done = np.asarray(terminated, dtype=bool) | truncated
         self._rewards.append(reward_t)
@@ -307,37 +381,51 @@ class PPOLearner:
         values = torch.stack(self._values)
         rewards = torch.stack(self._rewards)
         dones = torch.stack(self._dones)
+        utility = [torch.stack(part) for part in zip(*self._utility, strict=True)] if self.utility_dims else None
+        if utility is not None and utility[0].shape[0] != obs.shape[0]:
+            raise RuntimeError("update: call observe_utility() once per step when utility_dims is set")
         self._reset_buffer()
         with torch.no_grad():
-            next_value = self.critic(torch.as_tensor(next_obs, dtype=torch.float32))
+            next_value = self.critic(self._input(next_obs))
             advantages, returns = compute_gae(rewards, values, dones, next_value, cfg.gamma, cfg.gae_lambda)
 
         n = obs.shape[0] * obs.shape[1]
         b_obs = obs.reshape(n, -1)
         b_actions = actions.reshape(n, *actions.shape[2:])
-        b_logp, b_adv = logp_old.reshape(n), advantages.reshape(n)
+        b_logp, b_adv = logp_old.reshape(n, *logp_old.shape[2:]), advantages.reshape(n)
         b_returns, b_values = returns.reshape(n), values.reshape(n)
+        if utility is not None:
+            # eta changes nothing but this slot's utility, so its advantage is w_n (u_n - V_u,n(s)):
+            # no bootstrapping, and none of the time and failure returns' noise (docs/training.md).
+            b_weight, b_uvalue, b_utility = (part.reshape(n, self.utility_dims) for part in utility)
+            b_uadv = b_weight * (b_utility - b_uvalue)
         mb_size = n // cfg.num_minibatches
-        params = list(self.actor.parameters()) + list(self.critic.parameters())
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
         stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
                                                           "clip_frac")}
+        if utility is not None:
+            stats.update(utility_policy_loss=[], utility_value_loss=[])
         for _ in range(cfg.update_epochs):
             order = torch.randperm(n, generator=self.generator)
             for start in range(0, mb_size * cfg.num_minibatches, mb_size):
                 mb = order[start:start + mb_size]
                 dist = self.actor(b_obs[mb])
-                logp = dist.log_prob(b_actions[mb])
                 entropy = dist.entropy().mean()
-                log_ratio = logp - b_logp[mb]
+                if utility is None:
+                    log_ratio = dist.log_prob(b_actions[mb]) - b_logp[mb]
+                else:
+                    dim_ratio = dist.log_prob_dims(b_actions[mb]) - b_logp[mb]
+                    eta_log_ratio = dim_ratio[:, :self.utility_dims]
+                    log_ratio = dim_ratio[:, self.utility_dims:].sum(-1)
                 ratio = log_ratio.exp()
+                total_log_ratio = log_ratio if utility is None else log_ratio + eta_log_ratio.sum(-1)
                 with torch.no_grad():
-                    approx_kl = ((ratio - 1.0) - log_ratio).mean()
-                    clip_frac = ((ratio - 1.0).abs() > cfg.clip_coef).float().mean()
+                    approx_kl = ((total_log_ratio.exp() - 1.0) - total_log_ratio).mean()
+                    clip_frac = ((total_log_ratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean()
                 adv = b_adv[mb]
                 if cfg.norm_adv and adv.numel() > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                policy_loss = torch.max(-adv * ratio,
-                                        -adv * torch.clamp(ratio, 1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)).mean()
+                policy_loss = clipped_surrogate(ratio, adv, cfg.clip_coef)
                 value = self.critic(b_obs[mb])
                 if cfg.clip_vloss:
                     clipped = b_values[mb] + torch.clamp(value - b_values[mb], -cfg.clip_coef, cfg.clip_coef)
@@ -346,6 +434,17 @@ class PPOLearner:
                 else:
                     value_loss = 0.5 * ((value - b_returns[mb]) ** 2).mean()
                 loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss
+                if utility is not None:
+                    uadv = b_uadv[mb]
+                    if cfg.norm_adv:  # scale only: a zero weight (no data sent) keeps a zero advantage
+                        uadv = uadv / (uadv.pow(2).mean().sqrt() + 1e-8)
+                    utility_policy_loss = clipped_surrogate(eta_log_ratio.exp(), uadv, cfg.clip_coef)
+                    sent = b_weight[mb] > 0.0
+                    residual = (self.utility_critic(b_obs[mb]) - b_utility[mb]) * sent
+                    utility_value_loss = 0.5 * residual.pow(2).sum() / sent.sum().clamp(min=1)
+                    loss = loss + utility_policy_loss + cfg.vf_coef * utility_value_loss
+                    stats["utility_policy_loss"].append(utility_policy_loss.item())
+                    stats["utility_value_loss"].append(utility_value_loss.item())
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
@@ -371,26 +470,35 @@ class PPOLearner:
                 generator: torch.Generator | None = None) -> np.ndarray:
         """Actions for (B, obs) observations without touching the rollout buffer or this learner's
         generator: the mode when ``deterministic``, else a sample from ``generator``."""
-        dist = self.actor(torch.as_tensor(obs, dtype=torch.float32))
+        dist = self.actor(self._input(obs))
         return self._to_env(dist.mode() if deterministic else dist.sample(generator))
 
     @torch.no_grad()
     def value(self, obs: np.ndarray) -> np.ndarray:
         """Critic estimate V(obs) in scaled reward units."""
-        return self.critic(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        return self.critic(self._input(obs)).numpy()
 
     # Checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimiser, sampling generator and update count (between updates only)."""
         if self._obs:
             raise RuntimeError("state_dict: a rollout is in progress; checkpoint between updates")
-        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
-                "num_updates": self.num_updates}
+        state = {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
+                 "num_updates": self.num_updates}
+        if self.utility_dims:
+            state["utility_critic"] = self.utility_critic.state_dict()
+        if self.obs_stats is not None:
+            state["obs_stats"] = self.obs_stats.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
+        if self.utility_dims:
+            self.utility_critic.load_state_dict(state["utility_critic"])
+        if self.obs_stats is not None:
+            self.obs_stats.load_state_dict(state["obs_stats"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])

@@ -195,12 +195,14 @@ def envs_per_runner(train: TrainConfig, num_env_runners: int) -> int:
 def check_supported(train: TrainConfig) -> None:
     """ConfigError for TrainConfig options RLlib's PPO cannot honour."""
     unsupported = {"clip_vloss": train.clip_vloss, "target_kl": train.target_kl is not None,
-                   "norm_adv": not train.norm_adv}
+                   "norm_adv": not train.norm_adv, "utility_advantage": train.utility_advantage,
+                   "potential_shaping": train.potential_shaping > 0.0}
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
         raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
-                          "has no KL early stop and always standardises advantages); use the native trainer "
-                          "or the defaults (clip_vloss false, target_kl null, norm_adv true)")
+                          "has no KL early stop, always standardises advantages, has one advantage per agent "
+                          "and learns from the env's rewards); use the native trainer or clip_vloss false, "
+                          "target_kl null, norm_adv true, utility_advantage false, potential_shaping 0")
 
 
 def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runners: int = 0,
@@ -216,7 +218,8 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
     activation -> each module's ``DefaultModelConfig`` with separate actor and critic networks;
     num_envs -> env copies, split over the env runners (``envs_per_env_runner`` overrides it), so an
     update holds num_envs * rollout_steps env steps as in the native loop. ``clip_vloss: true``,
-    a ``target_kl`` and ``norm_adv: false`` have no RLlib counterpart and raise ConfigError.
+    a ``target_kl``, ``norm_adv: false``, ``utility_advantage: true`` and ``potential_shaping > 0``
+    have no RLlib counterpart and raise ConfigError.
     """
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig

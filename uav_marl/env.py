@@ -87,7 +87,9 @@ class UAVSemComEnv(ParallelEnv):
 
     `rate_bps` (N,), `delivered_bits` (N,), `remaining_bits` (N,), `cnr` (N, M), `channel` (N,)
     ints 0..M (0 for finished users), `power_w` (N,), `eta` (N,), `uav_xy_m` (2,), `quality` (N,),
-    `energy_j` (N,) in J, `out_of_area` (bool); at the last step also `mission_time_s`, `success`.
+    `energy_j` (N,) in J, `user_utility` (N,) = lambda Q - (1 - lambda) E per user, `utility_weight` (N,)
+    (delivered_bits / U with `per_bit`, 1 with `per_slot`: r_u = sum_n utility_weight_n user_utility_n),
+    `out_of_area` (bool); at the last step also `mission_time_s`, `success`.
 
     ## Arguments
 

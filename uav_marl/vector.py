@@ -297,9 +297,10 @@ class UAVSemComVector:
         energy = physics.computation_energy_j(eta, *self._energy_args)
         per_user_utility = cfg.quality_weight * quality - (1.0 - cfg.quality_weight) * energy
         if cfg.utility_reward == "per_bit":
-            utility = np.add.reduce(delivered * per_user_utility, axis=-1) * (1.0 / cfg.data_bits)
+            utility_weight = delivered * (1.0 / cfg.data_bits)
         else:  # literal eq. (14): the whole utility every slot.
-            utility = np.add.reduce(per_user_utility, axis=-1)
+            utility_weight = np.ones_like(per_user_utility)
+        utility = np.add.reduce(utility_weight * per_user_utility, axis=-1)
         target = self.uav_xy_m + decoded["move_m"]
         out_of_area = np.logical_or.reduce((target < 0.0) | (target > cfg.area_size_m), axis=-1)
         self.uav_xy_m = np.minimum(np.maximum(target, 0.0), cfg.area_size_m)
@@ -316,6 +317,7 @@ class UAVSemComVector:
             "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining,
             "cnr": self.cnr, "channel": channel, "power_w": decoded["power_w"], "eta": eta,
             "uav_xy_m": self.uav_xy_m, "quality": quality, "energy_j": energy,
+            "user_utility": per_user_utility, "utility_weight": utility_weight,
             "out_of_area": out_of_area, "mission_time_s": self.step_count * cfg.slot_s,
             "success": terminated, "done": done,
         }
