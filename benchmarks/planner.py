@@ -19,8 +19,9 @@ import numpy as np
 
 from uav_marl.baselines import greedy
 from uav_marl.config import EnvConfig
-from uav_marl.evaluation import mean_ci95, run_episodes
+from uav_marl.evaluation import run_episodes
 from uav_marl.planning import Planner, PlannerConfig, episode_lower_bounds_for, mission_time_lower_bound_s
+from uav_marl.stats import mean_ci95
 
 # One change at a time from greedy (centroid flight, P_max, round-robin channels) to the planner.
 ABLATION = {

@@ -182,29 +182,30 @@ def run_native(spec: dict) -> dict[str, Any]:
 
 def run_rllib(spec: dict) -> dict[str, Any]:
     t0 = time.perf_counter()
-    from trainers import rllib
+    from trainers.rllib import checkpoints, ray_setup, training
+    from uav_marl.vector import LAYOUTS
 
-    rllib.loopback_environment(None)
+    ray_setup.loopback_environment(None)
     import ray
 
     train_config, env_config = _configs(spec)
     runners = int(spec["num_env_runners"])
     with PeakMemory() as mem, tempfile.TemporaryDirectory() as out:
-        rllib.init_ray(None, num_cpus=max(os.cpu_count() or 1, runners + 1))
-        nodes = rllib.node_addresses()
-        if nodes != [rllib.LOOPBACK]:
-            raise RuntimeError(f"Ray advertises {nodes}, expected only {rllib.LOOPBACK}")
+        ray_setup.init_ray(None, num_cpus=max(os.cpu_count() or 1, runners + 1))
+        nodes = ray_setup.node_addresses()
+        if nodes != [ray_setup.LOOPBACK]:
+            raise RuntimeError(f"Ray advertises {nodes}, expected only {ray_setup.LOOPBACK}")
         setup_s = time.perf_counter() - t0
         try:
-            summary = rllib.train(train_config, env_config, out, num_env_runners=runners, verbose=False)
+            summary = training.train(train_config, env_config, out, num_env_runners=runners, verbose=False)
         finally:
             ray.shutdown()
         history = [json.loads(line) for line in (Path(out) / "metrics.jsonl").read_text().splitlines()]
-        policy, _, layout = rllib.policy_from_checkpoint(out, deterministic=False, seed=0)
+        policy, _, layout = checkpoints.policy_from_checkpoint(out, deterministic=False, seed=0)
         from ray.rllib.core.rl_module.rl_module import RLModule
 
-        ckpt = Path(out, rllib.CHECKPOINT_DIR, *rllib.MODULES_SUBDIR)
-        params = sum(p.numel() for agent in rllib.LAYOUTS[layout]
+        ckpt = Path(out, checkpoints.CHECKPOINT_DIR, *checkpoints.MODULES_SUBDIR)
+        params = sum(p.numel() for agent in LAYOUTS[layout]
                      for p in RLModule.from_checkpoint(str(ckpt / agent)).parameters())
         final_eval = _evaluate(policy, env_config, layout)
     final = summary["final"]

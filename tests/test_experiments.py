@@ -1,4 +1,4 @@
-"""The figure experiments (trainers/experiments.py): quick profiles end to end, resume, specs."""
+"""The figure experiments (trainers/experiments/): quick profiles end to end, resume, specs."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from trainers import experiments as ex
+from trainers.experiments import cli, jobs, runner, spec, store
 from uav_marl.config import ConfigError
+from uav_marl.stats import sample_stats
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -16,16 +17,16 @@ def rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("name", ex.EXPERIMENTS)
+@pytest.mark.parametrize("name", spec.EXPERIMENTS)
 def test_quick_profile_end_to_end(name: str, tmp_path: Path) -> None:
-    assert ex.main([name, "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert cli.main([name, "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
     out = tmp_path / name
-    experiment = ex.load_experiment(name, quick=True)
+    experiment = spec.load_experiment(name, quick=True)
     runs = rows(out / "runs.csv")
-    assert len(runs) == len(ex.make_jobs(experiment))
+    assert len(runs) == len(jobs.make_jobs(experiment))
     assert len({r["config_hash"] for r in runs}) == len(runs)
     summary = rows(out / "summary.csv")
-    assert summary and set(ex.SUMMARY_FIELDS) <= set(summary[0])
+    assert summary and set(store.SUMMARY_FIELDS) <= set(summary[0])
     methods = {r["method"] for r in summary}
     assert methods == set(experiment.spec.methods)
     for r in summary:
@@ -34,24 +35,24 @@ def test_quick_profile_end_to_end(name: str, tmp_path: Path) -> None:
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     if name == "training":
         for method in experiment.spec.methods:
-            if method in ex.RL_METHODS:
+            if method in spec.RL_METHODS:
                 assert any(r["metric"] == "train_mission_time_s" and r["method"] == method for r in summary)
 
 
 def test_resume_reruns_only_missing_jobs(tmp_path: Path) -> None:
     args = ["users", "--quick", "--out", str(tmp_path), "--no-progress"]
-    assert ex.main(args) == 0
+    assert cli.main(args) == 0
     runs_path = tmp_path / "users" / "runs.csv"
     first = rows(runs_path)
     removed = next(r for r in first if r["method"] == "greedy")
     kept = [r for r in first if r is not removed]
     # An interrupted sweep: one row missing and a half-written last line.
     with runs_path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=ex.RUN_FIELDS)
+        writer = csv.DictWriter(f, fieldnames=store.RUN_FIELDS)
         writer.writeheader()
         writer.writerows(kept)
         f.write("users,greedy,4,0,deadbeef")
-    assert ex.main(args) == 0
+    assert cli.main(args) == 0
     second = rows(runs_path)
     complete = [r for r in second if r.get("finished_at")]
     assert len(complete) == len(first)
@@ -61,16 +62,16 @@ def test_resume_reruns_only_missing_jobs(tmp_path: Path) -> None:
     assert rerun["config_hash"] == removed["config_hash"]
     assert rerun["mission_time_s"] == removed["mission_time_s"]
     # A third run has nothing to do.
-    assert ex.main(args) == 0
+    assert cli.main(args) == 0
     assert [r for r in rows(runs_path) if r.get("finished_at")] == complete
 
 
 def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
     # A learner and a baseline in two spawned worker processes give the rows a serial run gives.
-    experiment = ex.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[150],
+    experiment = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[150],
                                     seeds=1)
-    serial = ex.run_experiment(experiment, tmp_path / "serial", jobs=1, progress=False)
-    parallel = ex.run_experiment(experiment, tmp_path / "parallel", jobs=2, progress=False)
+    serial = runner.run_experiment(experiment, tmp_path / "serial", jobs=1, progress=False)
+    parallel = runner.run_experiment(experiment, tmp_path / "parallel", jobs=2, progress=False)
     assert serial["ran"] == parallel["ran"] == 2 and not parallel["failures"]
 
     def results(root: Path) -> dict[str, tuple[str, str]]:
@@ -81,11 +82,11 @@ def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
 
 def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
     # Fig. 6's runs are Fig. 4's N = 5 runs: the same hash, so the second experiment copies them.
-    users = ex.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[5], seeds=1)
-    training = ex.load_experiment("training", quick=True, methods=["hybrid", "greedy"], seeds=1)
-    assert {j.config_hash for j in ex.make_jobs(users)} == {j.config_hash for j in ex.make_jobs(training)}
-    ex.run_experiment(users, tmp_path, progress=False)
-    report = ex.run_experiment(training, tmp_path, progress=False)
+    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[5], seeds=1)
+    training = spec.load_experiment("training", quick=True, methods=["hybrid", "greedy"], seeds=1)
+    assert {j.config_hash for j in jobs.make_jobs(users)} == {j.config_hash for j in jobs.make_jobs(training)}
+    runner.run_experiment(users, tmp_path, progress=False)
+    report = runner.run_experiment(training, tmp_path, progress=False)
     assert report["reused"] == 2 and report["ran"] == 0
     copied = rows(tmp_path / "training" / "runs.csv")
     assert all(r["experiment"] == "training" for r in copied)
@@ -94,52 +95,52 @@ def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
 
 def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:
     base = ["lambda", "--quick", "--out", str(tmp_path), "--no-progress"]
-    assert ex.main(base) == 0
+    assert cli.main(base) == 0
     before = len(rows(tmp_path / "lambda" / "runs.csv"))
-    assert ex.main([*base, "--seeds", "3"]) == 0
+    assert cli.main([*base, "--seeds", "3"]) == 0
     after = rows(tmp_path / "lambda" / "runs.csv")
-    experiment = ex.load_experiment("lambda", quick=True)
-    new_seed_jobs = [m for m in experiment.spec.methods if m not in ex.REFERENCE_METHODS]
+    experiment = spec.load_experiment("lambda", quick=True)
+    new_seed_jobs = [m for m in experiment.spec.methods if m not in spec.REFERENCE_METHODS]
     assert len(after) == before + len(new_seed_jobs) * len(experiment.spec.sweep_values)
 
 
 def test_spec_schema_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
     path = tmp_path / "users.yaml"
-    path.write_text((ex.EXPERIMENT_DIR / "users.yaml").read_text() + "\nbogus: 1\n")
+    path.write_text((spec.EXPERIMENT_DIR / "users.yaml").read_text() + "\nbogus: 1\n")
     with pytest.raises(ConfigError, match="bogus"):
-        ex.load_experiment(path)
-    path.write_text((ex.EXPERIMENT_DIR / "users.yaml").read_text().replace("num_users", "num_user"))
+        spec.load_experiment(path)
+    path.write_text((spec.EXPERIMENT_DIR / "users.yaml").read_text().replace("num_users", "num_user"))
     with pytest.raises(ConfigError, match="num_user"):
-        ex.load_experiment(path)
+        spec.load_experiment(path)
     with pytest.raises(ConfigError, match="seeds"):
-        ex.load_experiment("users", seeds=0)
+        spec.load_experiment("users", seeds=0)
     with pytest.raises(ConfigError, match="methods"):
-        ex.load_experiment("users", methods=["greedy", "teleport"])
+        spec.load_experiment("users", methods=["greedy", "teleport"])
 
 
 def test_full_specs_load_with_paper_settings() -> None:
-    users = ex.load_experiment("users")
+    users = spec.load_experiment("users")
     assert users.spec.sweep_values == (4, 5, 6, 7, 8) and users.spec.seeds >= 3
     assert users.env.data_bits == 100e6 and users.env.quality_weight == 0.5
-    datasize = ex.load_experiment("datasize")
+    datasize = spec.load_experiment("datasize")
     assert datasize.env_at(150).data_bits == 150e6 and datasize.env.num_users == 8
-    training = ex.load_experiment("training")
+    training = spec.load_experiment("training")
     assert training.spec.train_episodes == 5000 and training.env.num_users == 5
-    lam = ex.load_experiment("lambda")
+    lam = spec.load_experiment("lambda")
     assert min(lam.spec.sweep_values) == 0 and max(lam.spec.sweep_values) == 1
 
 
 def test_student_t_interval() -> None:
-    s = ex.stats([1.0, 2.0, 3.0])
+    s = sample_stats([1.0, 2.0, 3.0])
     assert s["n"] == 3 and s["mean"] == 2.0 and s["std"] == 1.0
     assert s["ci95"] == pytest.approx(4.303 / 3**0.5)
-    assert ex.stats([5.0])["ci95"] == 0.0
+    assert sample_stats([5.0])["ci95"] == 0.0
 
 
 def test_claim_verdicts_on_synthetic_runs() -> None:
-    from trainers import claims
+    from trainers.experiments import claims
 
-    experiment = ex.load_experiment("users")
+    experiment = spec.load_experiment("users")
     noise = (-0.5, 0.0, 0.5)
 
     def runs_for(times: dict[str, dict[int, float]]) -> dict:
@@ -159,6 +160,6 @@ def test_claim_verdicts_on_synthetic_runs() -> None:
 
 
 def test_report_says_what_was_not_run(tmp_path: Path) -> None:
-    assert ex.main(["report", "--out", str(tmp_path)]) == 0
+    assert cli.main(["report", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "claims.md").read_text()
     assert text.count("**not run**") == 6 and "## Measured points" in text

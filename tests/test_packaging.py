@@ -22,7 +22,7 @@ def test_package_data_globs_cover_every_config_file():
 
 def test_experiment_specs_find_their_packaged_train_configs():
     """A missing train_config file silently means the TrainConfig defaults, so check each exists."""
-    from trainers.experiments import EXPERIMENTS, RL_METHODS, load_experiment
+    from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, load_experiment
 
     for name in EXPERIMENTS:
         spec = load_experiment(name).spec

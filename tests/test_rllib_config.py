@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from trainers import rllib
+from trainers.config import layout_from_flags
+from trainers.rllib import algorithm, checkpoints, cli, ray_setup
 from uav_marl.config import ConfigError
 
 
@@ -17,13 +18,13 @@ from uav_marl.config import ConfigError
     (None, None, "triple", "triple"), (3, None, "triple", "triple"),
 ])
 def test_layout_from_flags(agents, power, layout, expected):
-    assert rllib.layout_from_flags(agents, power, layout) == expected
+    assert layout_from_flags(agents, power, layout) == expected
 
 
 @pytest.mark.parametrize(("agents", "power", "layout"), [(3, "equal", None), (2, None, "triple"), (3, None, "ep")])
 def test_conflicting_layout_flags(agents, power, layout):
     with pytest.raises(ConfigError):
-        rllib.layout_from_flags(agents, power, layout)
+        layout_from_flags(agents, power, layout)
 
 
 def test_configs_from_args_like_the_native_cli(tmp_path):
@@ -31,47 +32,48 @@ def test_configs_from_args_like_the_native_cli(tmp_path):
     train_yaml.write_text("learning_rate: 0.001\nenv:\n  num_users: 4\n")
     env_yaml = tmp_path / "env.yaml"
     env_yaml.write_text("num_channels: 2\n")
-    train, env = rllib.configs_from_args(str(train_yaml), ["max_time_s=30", "train.num_envs=8", "env.rician_k=3"],
+    train, env = cli.configs_from_args(str(train_yaml), ["max_time_s=30", "train.num_envs=8", "env.rician_k=3"],
                                          env_config_path=str(env_yaml), layout="triple", seed=4, steps=999)
     assert (train.layout, train.seed, train.steps, train.episodes) == ("triple", 4, 999, None)
     assert (train.learning_rate, train.num_envs) == (0.001, 8)
     assert (env.num_users, env.num_channels, env.max_time_s, env.rician_k) == (4, 2, 30.0, 3.0)
     # A file of EnvConfig fields only is read as the env part.
-    _, env_only = rllib.configs_from_args(str(env_yaml), [])
+    _, env_only = cli.configs_from_args(str(env_yaml), [])
     assert env_only.num_channels == 2
     with pytest.raises(ConfigError):
-        rllib.configs_from_args(None, ["train.no_such_field=1"])
+        cli.configs_from_args(None, ["train.no_such_field=1"])
     with pytest.raises(ConfigError):
-        rllib.configs_from_args(None, ["no_such_field=1"])
+        cli.configs_from_args(None, ["no_such_field=1"])
 
 
 def test_budget_and_envs_per_runner():
-    train, env = rllib.configs_from_args(None, [], episodes=10)
-    assert rllib.budget_env_steps(train, env) == 10 * env.max_steps
-    assert rllib.envs_per_runner(train, 0) == train.num_envs and rllib.envs_per_runner(train, 3) == train.num_envs // 3
+    train, env = cli.configs_from_args(None, [], episodes=10)
+    assert algorithm.budget_env_steps(train, env) == 10 * env.max_steps
+    assert algorithm.envs_per_runner(train, 0) == train.num_envs
+    assert algorithm.envs_per_runner(train, 3) == train.num_envs // 3
 
 
 @pytest.mark.parametrize("override", ["train.clip_vloss=true", "train.target_kl=0.02", "train.norm_adv=false",
                                       "train.utility_advantage=true", "train.potential_shaping=10"])
 def test_unsupported_options_are_config_errors(override, capsys):
-    train, _ = rllib.configs_from_args(None, [override])
+    train, _ = cli.configs_from_args(None, [override])
     with pytest.raises(ConfigError, match="rllib backend"):
-        rllib.check_supported(train)
-    assert rllib.main(["--set", override, "--steps", "10"]) == 2
+        algorithm.check_supported(train)
+    assert cli.main(["--set", override, "--steps", "10"]) == 2
     assert "not available in the rllib backend" in capsys.readouterr().err
 
 
 def test_loopback_detection():
     for address in ("127.0.0.1:6379", "localhost:6379", "ray://127.0.0.1:10001", "[::1]:6379", "127.0.0.2"):
-        assert rllib._is_loopback(address), address
+        assert ray_setup._is_loopback(address), address
     for address in ("10.0.0.5:6379", "192.168.1.2:6379", "head.example:6379"):
-        assert not rllib._is_loopback(address), address
+        assert not ray_setup._is_loopback(address), address
 
 
 def test_not_a_checkpoint(tmp_path):
-    assert not rllib.is_checkpoint(tmp_path) and not rllib.is_checkpoint(tmp_path / "missing")
+    assert not checkpoints.is_checkpoint(tmp_path) and not checkpoints.is_checkpoint(tmp_path / "missing")
     with pytest.raises(FileNotFoundError):
-        rllib.read_checkpoint_meta(tmp_path)
+        checkpoints.read_checkpoint_meta(tmp_path)
 
 
 def test_importing_the_backend_does_not_import_ray():

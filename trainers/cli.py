@@ -17,6 +17,7 @@ import numpy as np
 
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
 from trainers.config import TrainConfig, apply_set_options, build_configs, layout_from_flags, load_train_yaml
+from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint
 from uav_marl.config import ConfigError, EnvConfig, as_dict, load_yaml
 from uav_marl.evaluation import format_references, format_summary, paired_references, run_episodes, summarise
 
@@ -97,12 +98,9 @@ def train_main(argv: Sequence[str]) -> int:
     pre.add_argument("--backend", choices=("native", "rllib"), default="native")
     known, remaining = pre.parse_known_args(argv)
     if known.backend == "rllib":
-        try:
-            from trainers import rllib
-        except ImportError as err:
-            print(f"uav-marl train --backend rllib needs Ray RLlib and trainers/rllib.py ({err})", file=sys.stderr)
-            return 2
-        return int(rllib.main(remaining) or 0)
+        from trainers.rllib.cli import main as rllib_main
+
+        return int(rllib_main(remaining) or 0)
 
     parser = train_parser()
     args = parser.parse_args(argv)
@@ -188,17 +186,12 @@ def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConf
             native_error = err
     if not target.exists():
         raise CheckpointError(f"{path}: no such file or directory")
-    try:
-        from trainers import rllib
-    except ImportError:
-        rllib = None
-    if rllib is not None and rllib.is_checkpoint(path):
-        policy, env_config, layout = rllib.policy_from_checkpoint(path, deterministic=deterministic, seed=seed)
+    if is_checkpoint(path):
+        policy, env_config, layout = policy_from_checkpoint(path, deterministic=deterministic, seed=seed)
         return policy, env_config, layout, "rllib"
     if native_error is not None:
         raise native_error
-    raise CheckpointError(f"{path} is not a run directory ({CHECKPOINT_NAME} missing) nor a checkpoint"
-                          + ("" if rllib is not None else " (RLlib checkpoints need trainers.rllib and Ray)"))
+    raise CheckpointError(f"{path} is not a run directory ({CHECKPOINT_NAME} missing) nor a checkpoint")
 
 
 def render_episode(policy: Any, env_config: EnvConfig, layout: str, seed: int, path: str) -> None:
@@ -271,14 +264,9 @@ def main(argv: Sequence[str]) -> int:
         if command == "evaluate":
             return evaluate_main(rest)
         if command == "experiment":
-            try:
-                from trainers import experiments
-            except ModuleNotFoundError as err:
-                if err.name != "trainers.experiments":
-                    raise
-                print("uav-marl experiment: trainers.experiments is not available in this checkout", file=sys.stderr)
-                return 2
-            return int(experiments.main(rest) or 0)
+            from trainers.experiments.cli import main as experiment_main
+
+            return int(experiment_main(rest) or 0)
     except CheckpointError as err:
         print(f"checkpoint error: {err}", file=sys.stderr)
         return 2

@@ -6,7 +6,6 @@ same fading in every slot whatever the policy: comparisons between policies are 
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -15,17 +14,10 @@ from uav_marl.actions import Policy
 from uav_marl.baselines import greedy
 from uav_marl.config import EnvConfig
 from uav_marl.planning import Planner, episode_lower_bounds_for
+from uav_marl.stats import mean_ci95
 from uav_marl.vector import UAVSemComVector
 
 REFERENCES: dict[str, Policy] = {"greedy": greedy, "planner": Planner()}
-
-
-def mean_ci95(values: np.ndarray) -> tuple[float, float]:
-    """Half-width of the normal-approximation 95% confidence interval of the mean (0 for n < 2)."""
-    values = np.asarray(values, dtype=np.float64)
-    if values.size < 2:
-        return float(values.mean()) if values.size else math.nan, 0.0
-    return float(values.mean()), float(1.96 * values.std(ddof=1) / math.sqrt(values.size))
 
 
 def run_episodes(policy: Policy, config: EnvConfig, layout: str = "hybrid", episodes: int = 100,

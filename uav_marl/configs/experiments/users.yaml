@@ -1,5 +1,5 @@
 # Fig. 4: mission time vs number of users N (data 100 Mb per user, lambda 0.5).
-# Keys are ExperimentSpec fields (trainers/experiments.py); unknown keys are errors.
+# Keys are ExperimentSpec fields (trainers/experiments/spec.py); unknown keys are errors.
 # env: EnvConfig overrides on top of env_config; train: TrainConfig overrides for the learners.
 figure: Fig. 4
 title: Mission time vs number of users (100 Mb per user, lambda = 0.5)

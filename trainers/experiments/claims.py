@@ -23,7 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from trainers import experiments as ex
+from trainers.experiments.spec import EXPERIMENTS, LABELS, RL_METHODS, Experiment, load_experiment
+from trainers.experiments.store import history_mission_times, read_summary, to_float
+from trainers.experiments.summary import matching_runs
+from uav_marl.stats import sample_stats
 
 
 @dataclass
@@ -34,21 +37,8 @@ class Claim:
     evidence: str
 
 
-def matching_runs(experiment: ex.Experiment, out_root: Path) -> dict[tuple[str, float | None], list[dict]]:
-    """runs.csv rows of the experiment's current jobs, by (method, x), sorted by seed."""
-    jobs = {job.config_hash: job for job in ex.make_jobs(experiment)}
-    out: dict[tuple[str, float | None], list[dict]] = {}
-    for row in ex.read_runs(out_root / experiment.spec.name / "runs.csv"):
-        job = jobs.get(row["config_hash"])
-        if job is not None:
-            out.setdefault((job.method, job.x), []).append(row)
-    for rows in out.values():
-        rows.sort(key=lambda r: int(r["seed"]))
-    return out
-
-
 def _values(runs: dict, method: str, x: float | None, metric: str = "mission_time_s") -> dict[int, float]:
-    return {int(r["seed"]): ex._float(r[metric]) for r in runs.get((method, x), [])}
+    return {int(r["seed"]): to_float(r[metric]) for r in runs.get((method, x), [])}
 
 
 def _mean(runs: dict, method: str, x: float | None, metric: str = "mission_time_s") -> float:
@@ -57,7 +47,7 @@ def _mean(runs: dict, method: str, x: float | None, metric: str = "mission_time_
 
 
 def _ci(values: list[float]) -> tuple[float, float]:
-    s = ex.stats(values)
+    s = sample_stats(values)
     return s["mean"], s["ci95"]
 
 
@@ -66,7 +56,7 @@ def _fmt(mean: float, half: float) -> str:
 
 
 def _seeds(runs: dict) -> str:
-    counts = sorted({len(v) for (m, _), v in runs.items() if m in ex.RL_METHODS})
+    counts = sorted({len(v) for (m, _), v in runs.items() if m in RL_METHODS})
     return "/".join(map(str, counts)) or "0"
 
 
@@ -76,11 +66,11 @@ def _verdict(flags: list[bool]) -> str:
     return "partly" if any(flags) else "does not hold"
 
 
-def _missing(runs: dict, experiment: ex.Experiment, methods: tuple[str, ...]) -> list[str]:
+def _missing(runs: dict, experiment: Experiment, methods: tuple[str, ...]) -> list[str]:
     return [m for m in methods if not any((m, x) in runs for x in experiment.settings())]
 
 
-def users_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
+def users_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     fig = experiment.spec.figure
     xs = experiment.settings()
     t_max = experiment.env.max_time_s
@@ -96,7 +86,7 @@ def users_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
         means = {m: _ci(list(_values(runs, m, x).values())) for m in ("hybrid", "ep", "triple", "greedy")
                  if (m, x) in runs}
         least.append(_mean(runs, "hybrid", x) < min(_mean(runs, "ep", x), _mean(runs, "triple", x)))
-        parts.append(f"N={x:g}: " + ", ".join(f"{ex.LABELS[m].split(' (')[0]} {_fmt(*v)}" for m, v in means.items()))
+        parts.append(f"N={x:g}: " + ", ".join(f"{LABELS[m].split(' (')[0]} {_fmt(*v)}" for m, v in means.items()))
     claims.append(Claim(fig, texts[0], _verdict(least),
                         "; ".join(parts) + f" s (mean ± 95% CI over {_seeds(runs)} seeds)"))
     flags, parts = [], []
@@ -120,7 +110,7 @@ def users_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
     return claims
 
 
-def datasize_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
+def datasize_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     fig = experiment.spec.figure
     text = "Mission time grows linearly with data size (Hybrid, EP); Triple PPO stays at T_max (N = 8)"
     missing = _missing(runs, experiment, ("hybrid", "ep", "triple"))
@@ -136,7 +126,7 @@ def datasize_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
         r2 = 1.0 - np.sum((y - (slope * xs + intercept)) ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-12)
         if method != "greedy":
             flags.append(r2 >= 0.98)
-        parts.append(f"{ex.LABELS[method].split(' (')[0]}: {slope:.3f} s/Mb, intercept {intercept:.1f} s, R² {r2:.3f}")
+        parts.append(f"{LABELS[method].split(' (')[0]}: {slope:.3f} s/Mb, intercept {intercept:.1f} s, R² {r2:.3f}")
     t_max = experiment.env.max_time_s
     triple = [_mean(runs, "triple", x) for x in xs]
     flags.append(all(t >= 0.95 * t_max for t in triple))
@@ -144,7 +134,7 @@ def datasize_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
     return [Claim(fig, text, _verdict(flags), "; ".join(parts))]
 
 
-def lambda_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
+def lambda_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     fig = experiment.spec.figure
     text = "eta, Q(eta) and energy rise with lambda (Hybrid); eta approaches eta*(lambda)"
     if _missing(runs, experiment, ("hybrid",)):
@@ -167,16 +157,16 @@ def lambda_claims(experiment: ex.Experiment, runs: dict) -> list[Claim]:
     return [Claim(fig, text, _verdict(flags), "; ".join(parts))]
 
 
-def training_claims(experiment: ex.Experiment, runs: dict, out_root: Path) -> list[Claim]:
+def training_claims(experiment: Experiment, runs: dict, out_root: Path) -> list[Claim]:
     fig = experiment.spec.figure
     budget = experiment.spec.train_episodes
     text = f"All three methods converge within {budget} episodes (N = 5, 100 Mb)"
-    missing = _missing(runs, experiment, ex.RL_METHODS)
+    missing = _missing(runs, experiment, RL_METHODS)
     if missing:
         return [Claim(fig, text, "not run", f"no runs of {', '.join(missing)}")]
     flags, parts = [], []
-    for method in ex.RL_METHODS:
-        curves = [ex.history_mission_times(out_root / experiment.spec.name / r["history"])
+    for method in RL_METHODS:
+        curves = [history_mission_times(out_root / experiment.spec.name / r["history"])
                   for r in runs[(method, None)] if r.get("history")]
         tail = max(1, budget // 10)
         last = [float(np.mean(c[-tail:])) for c in curves]
@@ -185,7 +175,7 @@ def training_claims(experiment: ex.Experiment, runs: dict, out_root: Path) -> li
         flags.append(all(c < 0.05 for c in change))
         first = [float(np.mean(c[:tail])) for c in curves]
         evaluation = _mean(runs, method, None)
-        parts.append(f"{ex.LABELS[method]}: first {tail} eps {np.mean(first):.1f} s, last {tail} "
+        parts.append(f"{LABELS[method]}: first {tail} eps {np.mean(first):.1f} s, last {tail} "
                      f"{np.mean(last):.1f} s (change vs the {tail} before: max {100 * max(change):.1f}%), "
                      f"evaluation {evaluation:.1f} s")
     return [Claim(fig, text, _verdict(flags), "; ".join(parts) + f" ({_seeds(runs)} seeds)")]
@@ -204,9 +194,9 @@ def evaluate_claims(out_root: str | Path = "results", **overrides: Any) -> list[
     """All claims, from the runs under ``out_root`` that match the specs (with ``overrides``)."""
     out_root = Path(out_root)
     claims: list[Claim] = []
-    for name in ex.EXPERIMENTS:
-        experiment = ex.load_experiment(name, **overrides)
-        runs = matching_runs(experiment, out_root)
+    for name in EXPERIMENTS:
+        experiment = load_experiment(name, **overrides)
+        runs = matching_runs(experiment, out_root / experiment.spec.name)
         if name == "users":
             claims += users_claims(experiment, runs)
         elif name == "datasize":
@@ -222,13 +212,13 @@ def figure_tables(out_root: str | Path = "results", **overrides: Any) -> str:
     """Markdown tables of each figure's points: mean ± 95% CI over seeds, from the summaries."""
     out_root = Path(out_root)
     parts = []
-    for name in ex.EXPERIMENTS:
-        experiment = ex.load_experiment(name, **overrides)
+    for name in EXPERIMENTS:
+        experiment = load_experiment(name, **overrides)
         path = out_root / name / "summary.csv"
         if not path.exists():
             parts.append(f"### {experiment.spec.figure} ({name})\n\nnot run\n")
             continue
-        rows = [r for r in ex.read_summary(path) if r["x"] is not None or experiment.spec.kind == "training"]
+        rows = [r for r in read_summary(path) if r["x"] is not None or experiment.spec.kind == "training"]
         metrics = {"sweep": ("mission_time_s",), "lambda": ("eta", "quality", "energy_j"),
                    "training": ("mission_time_s",)}[experiment.spec.kind]
         xs = experiment.settings()
@@ -248,7 +238,7 @@ def figure_tables(out_root: str | Path = "results", **overrides: Any) -> str:
                     cells.append("" if r is None else f"{r['mean']:.{digits}f} ± {r['ci95']:.{digits}f} "
                                  f"(n={int(r['n'])})")
                 if any(cells):
-                    lines.append(f"| {ex.LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+                    lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
             parts.append("\n".join(lines) + "\n")
     return "\n".join(parts)
 

@@ -1,0 +1,116 @@
+"""``uav-marl experiment NAME``: run, dry-run or re-plot an experiment, or ``report`` the claims."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from trainers.experiments.claims import claims_markdown, evaluate_claims, figure_tables
+from trainers.experiments.jobs import make_jobs
+from trainers.experiments.plots import plot_experiment
+from trainers.experiments.runner import run_experiment
+from trainers.experiments.spec import EXPERIMENTS, load_experiment
+from trainers.experiments.store import read_runs, write_summary
+from trainers.experiments.summary import matching_runs, summarise_experiment
+from uav_marl.config import ConfigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="uav-marl experiment",
+                                     description="Regenerate a figure of the paper (Sec. V) from seeded runs.")
+    parser.add_argument("name", choices=(*EXPERIMENTS, "all", "report"),
+                        help="users (Fig. 4), datasize (Fig. 5b), lambda (Fig. 5a), training (Fig. 6), all; "
+                        "or report: the paper's claims checked against the runs under --out (OUT/claims.md)")
+    parser.add_argument("--seeds", type=int, help="seeds per point (spec default: 3)")
+    parser.add_argument("--episodes", type=int, help="training episodes per learner (overrides the spec)")
+    parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per job (spec default: 100)")
+    parser.add_argument("--jobs", type=int, default=1, help="jobs run in parallel processes (default 1)")
+    parser.add_argument("--quick", action="store_true", help="the spec's quick profile: tiny budgets, seconds")
+    parser.add_argument("--out", default="results", help="results root; files go to OUT/NAME/ (default results)")
+    parser.add_argument("--config", help="an experiment YAML to use instead of the packaged experiments/NAME.yaml")
+    parser.add_argument("--plot-only", action="store_true", help="rebuild summary.csv and figure.png only")
+    parser.add_argument("--dry-run", action="store_true", help="list the jobs and how many are pending")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _terminate_as_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``uav-marl experiment ...``; SIGTERM (``kill PID``) stops the sweep like Ctrl-C, workers included."""
+    if threading.current_thread() is not threading.main_thread():
+        return _main(argv)
+    previous = signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    for option in ("seeds", "episodes", "eval_episodes", "jobs"):
+        value = getattr(args, option)
+        if value is not None and value < 1:
+            parser.error(f"--{option.replace('_', '-')}: {value} is out of range; allowed [1, inf)")
+    if args.config and args.name == "all":
+        parser.error("--config names one experiment; it cannot be used with 'all'")
+    if args.name == "report":
+        overrides = {"quick": args.quick, "seeds": args.seeds, "train_episodes": args.episodes,
+                     "eval_episodes": args.eval_episodes}
+        try:
+            text = (claims_markdown(evaluate_claims(args.out, **overrides)) + "\n## Measured points\n\n"
+                    + figure_tables(args.out, **overrides))
+        except ConfigError as err:
+            print(f"config error: {err}", file=sys.stderr)
+            return 2
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "claims.md").write_text(text)
+        print(text, end="")
+        return 0
+    names = EXPERIMENTS if args.name == "all" else (args.name,)
+    status = 0
+    for name in names:
+        try:
+            experiment = load_experiment(args.config or name, quick=args.quick, seeds=args.seeds,
+                                         train_episodes=args.episodes, eval_episodes=args.eval_episodes)
+        except ConfigError as err:
+            print(f"config error: {err}", file=sys.stderr)
+            return 2
+        out_dir = Path(args.out) / experiment.spec.name
+        if args.dry_run:
+            done = {r["config_hash"] for r in read_runs(out_dir / "runs.csv")}
+            jobs = make_jobs(experiment)
+            for job in jobs:
+                print(f"{'done   ' if job.config_hash in done else 'pending'} {job.label} {job.config_hash}")
+            print(f"{name}: {len(jobs)} jobs, {sum(j.config_hash not in done for j in jobs)} pending")
+            continue
+        if args.plot_only:
+            rows = summarise_experiment(experiment, out_dir)
+            write_summary(out_dir / "summary.csv", rows)
+            plot_experiment(experiment, rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
+            print(f"{name}: wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
+            continue
+        report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
+        print(f"{name}: {report['ran']} jobs ran, {report['skipped']} already done, "
+              f"{report['reused']} copied from sibling experiments, "
+              f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; "
+              f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
+        if report["failures"]:
+            status = 1
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""Running an experiment: its pending jobs (in parallel processes if asked), rows copied from
+sibling experiments, then summary.csv and figure.png."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any
+
+from trainers.experiments.jobs import Job, make_jobs, run_job
+from trainers.experiments.plots import plot_experiment
+from trainers.experiments.spec import REFERENCE_METHODS, Experiment
+from trainers.experiments.store import append_run, read_runs, write_summary
+from trainers.experiments.summary import matching_runs, summarise_experiment
+
+
+def _init_worker() -> None:
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+def run_experiment(experiment: Experiment, out_root: str | Path = "results", jobs: int = 1,
+                   progress: bool = True) -> dict[str, Any]:
+    """Run the experiment's pending jobs, then write summary.csv and figure.png.
+
+    Returns a dict with the out dir, the number of jobs, how many ran, how many were skipped and
+    the failures (label, error) of jobs that raised (those get no row and re-run next time).
+    """
+    out_dir = Path(out_root) / experiment.spec.name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs_path = out_dir / "runs.csv"
+    all_jobs = make_jobs(experiment)
+    done = {row["config_hash"] for row in read_runs(runs_path)}
+    reused = reuse_sibling_runs(all_jobs, done, out_dir)
+    done |= reused
+    pending = [job for job in all_jobs if job.config_hash not in done]
+    failures: list[tuple[str, str]] = []
+    bar = _progress_bar(len(all_jobs), len(all_jobs) - len(pending), experiment.spec.name, progress)
+    started = time.perf_counter()
+
+    def finished(job: Job, row: dict[str, Any] | None, error: BaseException | None) -> None:
+        if error is not None:
+            failures.append((job.label, f"{type(error).__name__}: {error}"))
+            print(f"job failed: {job.label}: {type(error).__name__}: {error}", file=sys.stderr)
+        else:
+            append_run(runs_path, row)
+        if bar is not None:
+            bar.set_postfix_str(job.label, refresh=False)
+            bar.update(1)
+
+    try:
+        if jobs <= 1 or len(pending) <= 1:
+            for job in pending:
+                try:
+                    row, error = run_job(job, out_dir), None
+                except Exception as err:  # noqa: BLE001 - a failed job must not stop the sweep
+                    row, error = None, err
+                finished(job, row, error)
+        else:
+            _run_parallel(pending, out_dir, jobs, finished)
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - started
+    summary_rows = summarise_experiment(experiment, out_dir)
+    write_summary(out_dir / "summary.csv", summary_rows)
+    plot_experiment(experiment, summary_rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
+    return {"out_dir": out_dir, "jobs": len(all_jobs), "ran": len(pending) - len(failures),
+            "skipped": len(all_jobs) - len(pending) - len(reused), "reused": len(reused), "failures": failures,
+            "elapsed_s": elapsed}
+
+
+def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[str]:
+    """Copy finished jobs with the same hash from the other experiments under the same root.
+
+    The settings overlap (Fig. 6's runs are Fig. 4's at N = 5; Fig. 5b's 100 Mb point is Fig. 4's
+    N = 8; Fig. 5a's lambda = 0.5 is Fig. 4's N = 5), and a job's hash covers everything that
+    determines its result, so a copy is exactly the row a re-run would give. Returns the hashes copied.
+    """
+    wanted = {job.config_hash: job for job in jobs if job.config_hash not in done
+              and job.method not in REFERENCE_METHODS}
+    copied: set[str] = set()
+    if not wanted:
+        return copied
+    for sibling in sorted(p for p in out_dir.parent.glob("*/runs.csv") if p.parent != out_dir):
+        for row in read_runs(sibling):
+            job = wanted.get(row["config_hash"])
+            if job is None or row["config_hash"] in copied:
+                continue
+            row = dict(row, experiment=job.experiment)
+            if row.get("history"):
+                source = sibling.parent / row["history"]
+                if not source.exists():
+                    continue
+                target = out_dir / "histories" / source.name
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_bytes(source.read_bytes())
+                row["history"] = str(target.relative_to(out_dir))
+            append_run(out_dir / "runs.csv", row)
+            copied.add(row["config_hash"])
+    return copied
+
+
+def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any) -> None:
+    """Run jobs in ``workers`` spawned processes; rows are written here, by one writer, as jobs end."""
+    context = multiprocessing.get_context("spawn")
+    executor = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker)
+    futures: dict[Future, Job] = {}
+    try:
+        for job in pending:
+            futures[executor.submit(run_job, job, out_dir)] = job
+        remaining = set(futures)
+        while remaining:
+            complete, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+            for future in complete:
+                error = future.exception()
+                finished(futures[future], None if error else future.result(), error)
+    except BaseException:
+        # Interrupted: drop queued jobs and stop running ones (their trainer checkpoints stay, so
+        # they resume next time); finished rows are already on disk.
+        processes = list((getattr(executor, "_processes", None) or {}).values())
+        executor.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        raise
+    executor.shutdown(wait=True)
+
+
+def _progress_bar(total: int, initial: int, name: str, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, initial=initial, desc=f"{name} jobs", unit="job", dynamic_ncols=True)

@@ -1,0 +1,125 @@
+"""The experiment's files: ``runs.csv`` (one row per finished job, appended and fsynced), the
+per-episode training histories (``histories/*.csv.gz``) and ``summary.csv``."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import gzip
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RUN_FIELDS = ("experiment", "method", "x", "seed", "config_hash", "mission_time_s", "mission_time_std",
+              "mission_time_ci95", "success_rate", "eta", "quality", "energy_j", "train_episodes",
+              "eval_episodes", "wall_s", "history", "code_version", "finished_at")
+SUMMARY_FIELDS = ("experiment", "method", "x", "metric", "n", "mean", "std", "ci95", "ci_low", "ci_high")
+
+
+def history_rows(history: Any) -> list[dict[str, Any]]:
+    """A TrainResult history (list of per-episode dicts, or dict of per-episode columns) as rows."""
+    if history is None:
+        return []
+    if isinstance(history, dict):
+        keys = list(history)
+        length = len(next(iter(history.values()))) if keys else 0
+        return [{k: _plain(history[k][i]) for k in keys} for i in range(length)]
+    rows = []
+    for item in history:
+        item = dataclasses.asdict(item) if dataclasses.is_dataclass(item) else dict(item)
+        rows.append({k: _plain(v) for k, v in item.items()})
+    return rows
+
+
+def _plain(value: Any) -> Any:
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def write_history(path: Path, rows: list[dict[str, Any]]) -> None:
+    """A per-episode history as CSV (gzip-compressed when the name ends in .gz; floats to 7
+    significant digits, which keeps mission times exact and returns to 1e-7 relative)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fields = list(dict.fromkeys(k for row in rows for k in row))
+    tmp = path.with_name(path.name + ".tmp")
+    with _open_text(tmp, "w") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows({k: f"{v:.7g}" if isinstance(v, float) else v for k, v in row.items()} for row in rows)
+    tmp.replace(path)
+
+
+def _open_text(path: Path, mode: str) -> Any:
+    gz = path.name.endswith(".gz") or path.name.endswith(".gz.tmp")
+    return gzip.open(path, mode + "t", newline="") if gz else path.open(mode, newline="")
+
+
+def history_mission_times(path: Path) -> np.ndarray:
+    """Per-episode mission times of a history CSV (.csv or .csv.gz), in episode order."""
+    with _open_text(Path(path), "r") as f:
+        rows = list(csv.DictReader(f))
+    key = next((k for k in ("mission_time_s", "mission_time", "episode_time_s") if rows and k in rows[0]), None)
+    if key is None:
+        raise ValueError(f"{path}: no mission_time_s column")
+    if "episode" in rows[0]:
+        rows.sort(key=lambda r: float(r["episode"]))
+    return np.array([float(r[key]) for r in rows])
+
+
+def read_runs(path: Path) -> list[dict[str, str]]:
+    """Rows of runs.csv; a truncated last line (an interrupted write) is dropped."""
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return [row for row in csv.DictReader(f)
+                if row.get("config_hash") and row.get("finished_at") and None not in row]
+
+
+def append_run(path: Path, row: dict[str, Any]) -> None:
+    new = not path.exists() or path.stat().st_size == 0
+    if not new:
+        with path.open("rb") as f:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":  # a line cut by an interruption: end it so this row stands alone
+                with path.open("a") as g:
+                    g.write("\n")
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=RUN_FIELDS, extrasaction="ignore")
+        if new:
+            writer.writeheader()
+        writer.writerow({k: _fmt(row.get(k, "")) for k in RUN_FIELDS})
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def fmt_x(x: float | None) -> str:
+    return "" if x is None else f"{x:g}"
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return "" if math.isnan(value) else repr(value)
+    return value
+
+
+def write_summary(path: Path, rows: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
+        writer.writeheader()
+        writer.writerows({k: _fmt(r[k]) for k in SUMMARY_FIELDS} for r in rows)
+
+
+def read_summary(path: Path) -> list[dict[str, Any]]:
+    with Path(path).open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["x"] = None if r["x"] == "" else float(r["x"])
+        for k in ("n", "mean", "std", "ci95", "ci_low", "ci_high"):
+            r[k] = to_float(r[k])
+    return rows
+
+
+def to_float(text: str) -> float:
+    return float(text) if text not in ("", None) else math.nan
