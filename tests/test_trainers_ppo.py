@@ -252,3 +252,27 @@ def test_normalised_learner_keeps_its_statistics_in_the_state_dict():
     before = learner.obs_stats.count
     learner.predict(obs)
     assert learner.obs_stats.count == before  # predict does not update the statistics
+
+
+def test_squashed_gaussian_log_prob_and_entropy_against_torch_and_monte_carlo():
+    mean, log_std = torch.tensor([[0.3, -1.2, 2.0]], dtype=torch.float64), torch.tensor([-0.5, 0.2, 0.0],
+                                                                                         dtype=torch.float64)
+    dist = DiagGaussianDist(mean, log_std, squash=True)
+    u = torch.tensor([[0.1, -2.5, 4.0]], dtype=torch.float64)
+    squashed = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()), [torch.distributions.transforms.TanhTransform()])
+    assert dist.log_prob(u).item() == pytest.approx(squashed.log_prob(torch.tanh(u)).sum().item(), rel=1e-9)
+    draws = squashed.sample((400_000,), ).clamp(-1 + 1e-12, 1 - 1e-12)
+    monte_carlo = -squashed.log_prob(draws).sum(-1).mean().item()
+    assert dist.entropy().item() == pytest.approx(monte_carlo, abs=0.01)
+
+
+def test_squashed_learner_sends_tanh_of_its_sample_into_the_space():
+    space = spaces.Box(np.array([-1.0, 0.0], np.float32), np.array([1.0, 4.0], np.float32))
+    learner = _learner(space, squash_actions=True, log_std_init=1.5)
+    obs = np.zeros((256, 3), np.float32)
+    env_action = learner.act(obs)
+    stored = learner._actions[-1].numpy()
+    np.testing.assert_allclose(env_action[:, 0], np.tanh(stored[:, 0]), atol=1e-6)
+    np.testing.assert_allclose(env_action[:, 1], 2.0 * (np.tanh(stored[:, 1]) + 1.0), atol=1e-6)
+    assert np.all(space.low <= env_action) and np.all(env_action <= space.high)

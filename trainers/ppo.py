@@ -13,8 +13,9 @@ never share randomness or parameters. The policy head follows the agent's action
                      actor features (``state_dependent_std``); summed over dimensions
 ===================  ==================================================================
 
-The env receives Box actions clipped into the space; the learner keeps the unclipped sample, so the
-log-probability of the action it learns from is the one it drew.
+The env receives Box actions clipped into the space (or tanh-squashed, ``squash_actions``); the
+learner keeps the unclipped (pre-squash) sample, so the log-probability of the action it learns
+from is the one it drew.
 
 The learner interface the rollout loop relies on (see :class:`trainers.learner.Learner`):
 ``act(obs) -> env action`` (explore and remember), ``observe(reward, terminated, truncated,
@@ -87,11 +88,18 @@ class RaggedCategoricalDist:
 
 
 class DiagGaussianDist:
-    """Diagonal Gaussian over the last axis; log-probs and entropies summed over dimensions."""
+    """Diagonal Gaussian over the last axis; log-probs and entropies summed over dimensions.
 
-    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor) -> None:
+    With ``squash`` the env action is a = tanh(u) for u ~ N(mu, sigma^2): samples and stored actions
+    are u, and the log-density of a is log N(u) - sum log(1 - tanh(u)^2) (the change of variables).
+    The correction depends on u alone, so PPO's ratios are those of the Gaussian; the entropy of a is
+    H(u) + E[log(1 - tanh(u)^2)], with the expectation by 32-point Gauss-Hermite quadrature.
+    """
+
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor, squash: bool = False) -> None:
         self.mean = mean
         self.log_std = log_std.expand_as(mean)
+        self.squash = squash
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
         return self.log_prob_dims(action).sum(-1)
@@ -99,10 +107,17 @@ class DiagGaussianDist:
     def log_prob_dims(self, action: torch.Tensor) -> torch.Tensor:
         """(..., D) log-density of each dimension (they are independent)."""
         z = (action - self.mean) * torch.exp(-self.log_std)
-        return -0.5 * z * z - self.log_std - _HALF_LOG_2PI
+        log_density = -0.5 * z * z - self.log_std - _HALF_LOG_2PI
+        return log_density - _log_tanh_jacobian(action) if self.squash else log_density
 
     def entropy(self) -> torch.Tensor:
-        return (0.5 + _HALF_LOG_2PI + self.log_std).sum(-1)
+        gaussian = 0.5 + _HALF_LOG_2PI + self.log_std
+        if not self.squash:
+            return gaussian.sum(-1)
+        nodes, weights = _gauss_hermite(self.mean.dtype)
+        u = self.mean.unsqueeze(-1) + math.sqrt(2.0) * torch.exp(self.log_std).unsqueeze(-1) * nodes
+        expected_log_jacobian = (_log_tanh_jacobian(u) * weights).sum(-1) / math.sqrt(math.pi)
+        return (gaussian + expected_log_jacobian).sum(-1)
 
     def sample(self, generator: torch.Generator | None) -> torch.Tensor:
         noise = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype)
@@ -110,6 +125,16 @@ class DiagGaussianDist:
 
     def mode(self) -> torch.Tensor:
         return self.mean
+
+
+def _log_tanh_jacobian(u: torch.Tensor) -> torch.Tensor:
+    """log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|."""
+    return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+
+
+def _gauss_hermite(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    nodes, weights = np.polynomial.hermite.hermgauss(32)
+    return torch.as_tensor(nodes, dtype=dtype), torch.as_tensor(weights, dtype=dtype)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,6 +177,7 @@ class Actor(nn.Module):
             if len(action_space.shape) != 1:
                 raise ValueError("Box action spaces must be one-dimensional")
             self.kind = "gaussian"
+            self.squash = config.squash_actions
             dim = int(action_space.shape[0])
             out = dim
             self.state_dependent_std = config.state_dependent_std
@@ -175,7 +201,7 @@ class Actor(nn.Module):
             log_std = torch.clamp(self.log_std_head(features), LOG_STD_MIN, LOG_STD_MAX)
         else:
             log_std = self.log_std
-        return DiagGaussianDist(out, log_std)
+        return DiagGaussianDist(out, log_std, squash=self.squash)
 
 
 class Critic(nn.Module):
@@ -316,6 +342,8 @@ class PPOLearner:
 
     def _to_env(self, action: torch.Tensor) -> np.ndarray:
         if self.is_box:
+            if self.config.squash_actions:  # tanh(u) in (-1, 1), mapped onto [low, high]
+                return (self._low + 0.5 * (torch.tanh(action) + 1.0) * (self._high - self._low)).numpy()
             return torch.clamp(action, self._low, self._high).numpy()
         out = action.numpy().astype(np.int64)
         return out[..., 0] if isinstance(self.action_space, spaces.Discrete) else out
