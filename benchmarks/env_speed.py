@@ -1,13 +1,17 @@
-"""Environment throughput: single-env ParallelEnv steps/s and batched env-steps/s.
+"""Environment throughput, compiled kernel beside the numpy reference: single-env ParallelEnv steps/s
+and batched env-steps/s, and the first step of a fresh process.
 
-    python benchmarks/env_speed.py                       # N = 5, B = 1, 64, 1024
+    python benchmarks/env_speed.py                                   # N = 5, M = 3, B = 1, 64, 1024
+    python benchmarks/env_speed.py --num-users 32 --num-channels 8 --batch-sizes 1 1024
     python benchmarks/env_speed.py --duration 2 --repeats 7 --batch-sizes 1 64 1024 4096
 
 Each figure is the median over ``--repeats`` timed runs of about ``--duration`` seconds each, after a
-short warm-up. Actions are drawn beforehand from the action spaces (a pool cycled through), so the
-timings are of the env only; episode ends are included (the single env is reset when its episode
-ends, the batched simulator autoresets). Aims from the issue: >= 20k steps/s single, >= 1M
-env-steps/s batched at N = 5.
+short warm-up; the two engines alternate within each repeat, and the speed-up is the median of the
+per-repeat ratios. Actions are drawn beforehand from the action spaces (a pool cycled through), so
+the timings are of the env only; episode ends are included (the single env is reset when its episode
+ends, the batched simulator autoresets). The first step of a fresh process (import, reset and one
+step, with the kernels loaded from numba's on-disk cache) is timed in a child process. Aims from
+issue 11 at N = 5: single >= 25k steps/s, batched B = 1024 >= 3M env-steps/s and >= 4x the reference.
 """
 
 from __future__ import annotations
@@ -16,20 +20,34 @@ import argparse
 import json
 import platform
 import statistics
+import subprocess
+import sys
 import time
 
+import numba
 import numpy as np
 
 import uav_marl
 from uav_marl import UAVSemComVector
 from uav_marl.baselines import make_random
+from uav_marl.vector import ENGINES
 
 POOL = 64  # distinct pre-drawn actions cycled through
 
+FIRST_STEP_SCRIPT = """
+import time
+start = time.perf_counter()
+import uav_marl
+env = uav_marl.parallel_env({layout!r}, num_users={num_users}, num_channels={num_channels})
+env.reset(seed=0)
+env.step({{a: env.action_space(a).sample() for a in env.agents}})
+print(time.perf_counter() - start)
+"""
 
-def time_single(layout: str, num_users: int, duration: float, seed: int = 0) -> float:
+
+def time_single(config: uav_marl.EnvConfig, layout: str, engine: str, duration: float, seed: int = 0) -> float:
     """Steps per second of one ``uav_marl.parallel_env`` (reset included when episodes end)."""
-    env = uav_marl.parallel_env(layout, num_users=num_users)
+    env = uav_marl.parallel_env(layout, config=config, engine=engine)
     env.reset(seed=seed)
     for i, agent in enumerate(env.possible_agents):
         env.action_space(agent).seed(seed + i)
@@ -48,9 +66,10 @@ def time_single(layout: str, num_users: int, duration: float, seed: int = 0) -> 
             return steps / (now - start)
 
 
-def time_batched(layout: str, num_users: int, num_envs: int, duration: float, seed: int = 0) -> float:
+def time_batched(config: uav_marl.EnvConfig, layout: str, engine: str, num_envs: int, duration: float,
+                 seed: int = 0) -> float:
     """Env-steps per second (copies x steps) of ``UAVSemComVector(num_envs)`` with autoreset."""
-    sim = UAVSemComVector(num_envs, layout, uav_marl.EnvConfig(num_users=num_users), autoreset=True)
+    sim = UAVSemComVector(num_envs, layout, config, autoreset=True, engine=engine)
     obs, _ = sim.reset(seed=seed)
     policy = make_random(seed)
     pool = [policy(obs, sim) for _ in range(min(POOL, max(4, 4096 // num_envs)))]
@@ -66,10 +85,25 @@ def time_batched(layout: str, num_users: int, num_envs: int, duration: float, se
             return steps * num_envs / (now - start)
 
 
-def median_rate(fn, repeats: int, duration: float, warmup: float) -> tuple[float, list[float]]:
-    fn(warmup)
-    rates = [fn(duration) for _ in range(repeats)]
-    return statistics.median(rates), rates
+def compare_engines(rate, repeats: int, duration: float, warmup: float) -> dict[str, object]:
+    """rate(engine, seconds) -> per second; the engines alternate in every repeat."""
+    for engine in ENGINES:
+        rate(engine, warmup)
+    runs: dict[str, list[float]] = {engine: [] for engine in ENGINES}
+    for _ in range(repeats):
+        for engine in ENGINES:
+            runs[engine].append(rate(engine, duration))
+    result: dict[str, object] = {engine: {"median": statistics.median(r), "all": r} for engine, r in runs.items()}
+    result["speedup"] = statistics.median(k / r for k, r in zip(runs["kernel"], runs["reference"], strict=True))
+    return result
+
+
+def first_step_seconds(layout: str, num_users: int, num_channels: int) -> float:
+    """Import, reset and first step of a child process, in s (run twice: the first fills the cache)."""
+    script = FIRST_STEP_SCRIPT.format(layout=layout, num_users=num_users, num_channels=num_channels)
+    for _ in range(2):
+        done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    return float(done.stdout.split()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,38 +112,44 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats per figure; the median is shown")
     parser.add_argument("--warmup", type=float, default=0.3, help="untimed seconds before the repeats")
     parser.add_argument("--num-users", type=int, default=5, help="N (default 5)")
+    parser.add_argument("--num-channels", type=int, default=3, help="M (default 3)")
     parser.add_argument("--layout", choices=sorted(uav_marl.LAYOUTS), default="hybrid")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024], metavar="B")
+    parser.add_argument("--no-first-step", action="store_true", help="skip timing a fresh process's first step")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.duration <= 0 or args.warmup < 0 or any(b < 1 for b in args.batch_sizes):
         parser.error("--repeats and --batch-sizes must be >= 1, --duration > 0, --warmup >= 0")
+    config = uav_marl.EnvConfig(num_users=args.num_users, num_channels=args.num_channels)
 
     results: dict[str, object] = {
-        "layout": args.layout, "num_users": args.num_users, "duration_s": args.duration, "repeats": args.repeats,
-        "python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
+        "layout": args.layout, "num_users": args.num_users, "num_channels": args.num_channels,
+        "duration_s": args.duration, "repeats": args.repeats, "python": platform.python_version(),
+        "numpy": np.__version__, "numba": numba.__version__, "machine": platform.machine(),
     }
-    single, single_all = median_rate(lambda d: time_single(args.layout, args.num_users, d),
-                                     args.repeats, args.duration, args.warmup)
-    results["single_steps_per_s"] = single
-    results["single_all"] = single_all
-    batched = {}
-    for b in args.batch_sizes:
-        rate, rates = median_rate(lambda d, b=b: time_batched(args.layout, args.num_users, b, d),
-                                  args.repeats, args.duration, args.warmup)
-        batched[b] = {"env_steps_per_s": rate, "all": rates}
-    results["batched"] = batched
+    results["single"] = compare_engines(lambda engine, d: time_single(config, args.layout, engine, d),
+                                        args.repeats, args.duration, args.warmup)
+    results["batched"] = {
+        b: compare_engines(lambda engine, d, b=b: time_batched(config, args.layout, engine, b, d),
+                           args.repeats, args.duration, args.warmup)
+        for b in args.batch_sizes}
+    if not args.no_first_step:
+        results["first_step_s"] = first_step_seconds(args.layout, args.num_users, args.num_channels)
 
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
-    print(f"uav_semcom_v0 {args.layout}, N = {args.num_users}: median of {args.repeats} x {args.duration:g} s "
-          f"(python {results['python']}, numpy {results['numpy']})")
-    print(f"  single ParallelEnv : {single:12,.0f} steps/s      (aim >= 20,000)")
-    for b, row in batched.items():
-        print(f"  batched B = {b:<6d} : {row['env_steps_per_s']:12,.0f} env-steps/s  "
-              f"({row['env_steps_per_s'] / b:,.0f} batch steps/s)")
-    print("  (aim for batched: >= 1,000,000 env-steps/s)")
+    print(f"uav_semcom_v0 {args.layout}, N = {args.num_users}, M = {args.num_channels}: median of {args.repeats} x "
+          f"{args.duration:g} s (python {results['python']}, numpy {results['numpy']}, numba {results['numba']})")
+    print(f"  {'':22s} {'kernel':>14s} {'reference':>14s} {'speed-up':>9s}")
+    rows = [("single ParallelEnv", results["single"], "steps/s")]
+    rows += [(f"batched B = {b}", row, "env-steps/s") for b, row in results["batched"].items()]
+    for name, row, unit in rows:
+        print(f"  {name:22s} {row['kernel']['median']:14,.0f} {row['reference']['median']:14,.0f} "
+              f"{row['speedup']:8.2f}x  {unit}")
+    if "first_step_s" in results:
+        print(f"  first step of a fresh process (import, reset, step; cached kernels): {results['first_step_s']:.2f} s")
+    print("  (aims at N = 5: single >= 25,000 steps/s; batched B = 1024 >= 3,000,000 env-steps/s and >= 4x)")
     return 0
 
 

@@ -1,5 +1,5 @@
-"""benchmarks/env_speed.py runs and reports positive rates (a tiny budget: this checks it works,
-not how fast the env is)."""
+"""benchmarks/env_speed.py runs and reports positive rates for both engines (a tiny budget: this
+checks it works, not how fast the env is)."""
 
 from __future__ import annotations
 
@@ -15,10 +15,15 @@ def test_env_speed_benchmark_runs(capsys):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main(["--duration", "0.05", "--repeats", "2", "--warmup", "0", "--batch-sizes", "1", "8",
-                        "--json"]) == 0
+                        "--no-first-step", "--json"]) == 0
     results = json.loads(capsys.readouterr().out)
-    assert results["num_users"] == 5 and results["single_steps_per_s"] > 0
+    assert (results["num_users"], results["num_channels"]) == (5, 3) and "first_step_s" not in results
     assert set(results["batched"]) == {"1", "8"}
-    assert all(row["env_steps_per_s"] > 0 and len(row["all"]) == 2 for row in results["batched"].values())
-    assert module.main(["--duration", "0.05", "--repeats", "1", "--warmup", "0", "--batch-sizes", "2"]) == 0
-    assert "single ParallelEnv" in capsys.readouterr().out
+    for row in [results["single"], *results["batched"].values()]:
+        for engine in ("kernel", "reference"):
+            assert row[engine]["median"] > 0 and len(row[engine]["all"]) == 2
+        assert row["speedup"] > 0
+    assert module.main(["--duration", "0.05", "--repeats", "1", "--warmup", "0", "--batch-sizes", "2",
+                        "--num-users", "3", "--num-channels", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "single ParallelEnv" in out and "N = 3, M = 2" in out and "first step of a fresh process" in out

@@ -441,7 +441,7 @@ def test_greedy_succeeds_at_defaults_and_beats_hover(n):
 
 
 def test_physics_is_what_the_env_uses():
-    """The env's per-slot SINR equals physics.noma_sinr on the info's own arrays (one implementation)."""
+    """The env's per-slot rates equal physics.noma_sinr and rate_bps on the info's own arrays."""
     env = uav_marl.parallel_env("hybrid")
     env.reset(seed=0)
     _, _, _, _, infos = env.step(random_actions(env, np.random.default_rng(2)))

@@ -168,8 +168,8 @@ def test_python_lists_and_integer_dtypes_are_accepted():
 # Configs -------------------------------------------------------------------------------------------
 BAD_VALUES = {
     # field: (bad values, text of the allowed range that the error must name)
-    "num_users": ([0, -1, 17, 100], "[1, 16]"),
-    "num_channels": ([0, 9], "[1, 8]"),
+    "num_users": ([0, -1, 65, 100], "[1, 64]"),
+    "num_channels": ([0, 17], "[1, 16]"),
     "area_size_m": ([0.0, -5.0, float("inf"), float("nan")], "(0, inf)"),
     "uav_height_m": ([0.0, -1.0], "(0, inf)"),
     "max_speed_mps": ([-0.1], "[0, inf)"),
@@ -236,6 +236,16 @@ def test_wrong_types_and_shapes():
         assert str(err.value).startswith(name), (kwargs, str(err.value))
 
 
+@pytest.mark.parametrize(("n", "m", "size", "int64"), [(16, 8, "1.853e+15", False), (64, 16, "5.607e+78", True)])
+def test_joint_channel_code_too_large_names_size_and_factorised_form(n, m, size, int64):
+    with pytest.raises(ConfigError) as err:
+        EnvConfig(channel_action="joint", num_users=n, num_channels=m)
+    message = str(err.value)
+    assert f"Discrete({m + 1}^{n}) = Discrete({size})" in message and "multidiscrete" in message, message
+    assert ("int64" in message) == int64, message
+    assert EnvConfig(channel_action="joint", num_users=15, num_channels=3).num_users == 15  # 4^15 < 2^31
+
+
 def test_unknown_keys_are_errors():
     with pytest.raises(ConfigError, match="unknown EnvConfig key.*num_user"):
         EnvConfig().replace(num_user=4)
@@ -276,7 +286,7 @@ def test_config_mapping_given_to_the_env():
 
 
 @settings(max_examples=40, deadline=None)
-@given(n=st.integers(1, 16), m=st.integers(1, 8), lam=st.floats(0, 1), area=st.floats(1.0, 1e4),
+@given(n=st.integers(1, 64), m=st.integers(1, 16), lam=st.floats(0, 1), area=st.floats(1.0, 1e4),
        k=st.floats(0, 100), alpha=st.floats(2, 6))
 def test_valid_configs_construct(n, m, lam, area, k, alpha):
     cfg = EnvConfig(num_users=n, num_channels=m, quality_weight=lam, area_size_m=area, rician_k=k,
@@ -303,8 +313,8 @@ def test_yaml_errors(tmp_path):
     with pytest.raises(ConfigError, match="num_userz"):
         EnvConfig.from_yaml(unknown)
     bad_value = tmp_path / "bad.yaml"
-    bad_value.write_text("num_users: 40\n")
-    with pytest.raises(ConfigError, match=r"num_users.*\[1, 16\]"):
+    bad_value.write_text("num_users: 65\n")
+    with pytest.raises(ConfigError, match=r"num_users.*\[1, 64\]"):
         EnvConfig.from_yaml(bad_value)
     bad_type = tmp_path / "type.yaml"
     bad_type.write_text("quality_weight: high\n")
@@ -382,7 +392,7 @@ def test_cli_baseline_greedy_subprocess():
     bad = subprocess.run([*uav_marl_command(), "baseline", "greedy", "--episodes", "2",
                           "--set", "num_users=0"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert bad.returncode == 2
-    assert "num_users" in bad.stderr and "[1, 16]" in bad.stderr and "Traceback" not in bad.stderr
+    assert "num_users" in bad.stderr and "[1, 64]" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_cli_help_version_and_unknown_command(capsys):

@@ -188,6 +188,10 @@ def as_dict(config: Any) -> dict:
     return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)}
 
 
+# Largest joint channel code space: beyond it one sample's float32 logits alone take 8 GiB.
+JOINT_CHANNEL_CODES_MAX = 2**31 - 1
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Parameters of the UAV semantic-communication system (Table I of the paper and Sec. II-IV).
@@ -196,8 +200,8 @@ class EnvConfig:
     Derived constants (linear gains, number of slots) are properties, never separate fields.
     """
 
-    num_users: int = spec(5, "N, ground users", low=1, high=16)
-    num_channels: int = spec(3, "M, orthogonal channels shared by NOMA", low=1, high=8)
+    num_users: int = spec(5, "N, ground users", low=1, high=64)
+    num_channels: int = spec(3, "M, orthogonal channels shared by NOMA", low=1, high=16)
     area_size_m: float = spec(200.0, "L, side of the square area [0, L] x [0, L]", low=0, low_open=True)
     uav_height_m: float = spec(100.0, "H, fixed UAV altitude", low=0, low_open=True)
     uav_start_xy_m: tuple[float, float] = spec((0.0, 0.0), "UAV start (base station), inside the area",
@@ -258,9 +262,15 @@ class EnvConfig:
         low_db, high_db = self.cnr_obs_range_db
         if not low_db < high_db:
             raise ConfigError(f"cnr_obs_range_db: low {low_db:g} must be below high {high_db:g}")
-        if self.channel_action == "joint" and (self.num_channels + 1) ** self.num_users > 2**31 - 1:
-            raise ConfigError("channel_action: 'joint' needs (num_channels+1)^num_users < 2^31; "
-                              "use 'multidiscrete'")
+        codes = (self.num_channels + 1) ** self.num_users
+        if self.channel_action == "joint" and codes > JOINT_CHANNEL_CODES_MAX:
+            beyond_int64 = ", more codes than int64 can number" if codes > np.iinfo(np.int64).max else ""
+            raise ConfigError(
+                f"channel_action: 'joint' at num_users={self.num_users}, num_channels={self.num_channels} is "
+                f"Discrete({self.num_channels + 1}^{self.num_users}) = Discrete({float(codes):.4g}){beyond_int64}; "
+                f"a Categorical over more than 2^31 - 1 codes does not fit in memory (8 GiB of float32 logits "
+                f"per sample). Use channel_action='multidiscrete', the factorised form "
+                f"MultiDiscrete([{self.num_channels + 1}] * {self.num_users}): one channel choice per user")
 
     # Derived constants -------------------------------------------------------------------------
     @property

@@ -14,6 +14,9 @@ from uav_marl.config import EnvConfig, from_mapping
 from uav_marl.vector import LAYOUTS, UAVSemComVector, check_layout
 
 ENV_NAME = "uav_semcom_v0"
+# Info arrays of every step (out_of_area is added as a bool; mission_time_s and success at the last step).
+STEP_INFO_ARRAYS = ("rate_bps", "delivered_bits", "remaining_bits", "cnr", "channel", "power_w", "eta", "uav_xy_m",
+                      "quality", "energy_j")
 
 
 class UAVSemComEnv(ParallelEnv):
@@ -95,7 +98,8 @@ class UAVSemComEnv(ParallelEnv):
 
     `layout` ('hybrid' | 'ep' | 'triple'), `render_mode` (None | 'human' | 'rgb_array' | 'ansi'),
     `config` (an :class:`EnvConfig`, a mapping or None), `max_cycles` (sets T_max = max_cycles *
-    t_slot, for PettingZoo tooling), and any :class:`EnvConfig` field as a keyword override.
+    t_slot, for PettingZoo tooling), `engine` ('kernel', compiled, the default, or 'reference',
+    numpy; the same episodes to rounding), and any :class:`EnvConfig` field as a keyword override.
 
     ## Version history
 
@@ -107,7 +111,7 @@ class UAVSemComEnv(ParallelEnv):
 
     def __init__(self, layout: str = "hybrid", render_mode: str | None = None,
                  config: EnvConfig | dict | None = None, max_cycles: int | None = None,
-                 **overrides: Any) -> None:
+                 engine: str = "kernel", **overrides: Any) -> None:
         super().__init__()
         check_layout(layout)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -122,7 +126,7 @@ class UAVSemComEnv(ParallelEnv):
         self.config = base.replace(**overrides) if overrides else base
         self.layout = layout
         self.render_mode = render_mode
-        self.core = UAVSemComVector(1, layout, self.config, autoreset=False)
+        self.core = UAVSemComVector(1, layout, self.config, autoreset=False, engine=engine)
         self.possible_agents = list(LAYOUTS[layout])
         self.agents: list[str] = []
         self.state_space = self.core.state_space
@@ -151,15 +155,16 @@ class UAVSemComEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         obs, rewards, terminated, truncated, info = self.core.step(actions)
-        single = {key: value[0] for key, value in info.items() if key not in ("mission_time_s", "success", "done")}
-        single["out_of_area"] = bool(single["out_of_area"])
+        single = {key: info[key][0] for key in STEP_INFO_ARRAYS}
+        single["out_of_area"] = bool(info["out_of_area"][0])
         term, trunc = bool(terminated[0]), bool(truncated[0])
         if term or trunc:
             single["mission_time_s"] = float(info["mission_time_s"][0])
             single["success"] = term
         agents = self.agents
         self._last_info = single
-        self._trail.append(self.core.uav_xy_m[0].copy())
+        if self.render_mode is not None:  # the trail is drawn by render() only
+            self._trail.append(self.core.uav_xy_m[0].copy())
         observations = {a: obs[a][0] for a in agents}
         reward_dict = {a: float(rewards[a][0]) for a in agents}
         terminations = dict.fromkeys(agents, term)

@@ -8,8 +8,12 @@ of shape ``(B, ...)``.
 Randomness: copy ``i`` owns its own ``numpy.random.Generator``; ``reset(seed=s)`` seeds copy ``i``
 with ``s + i`` (the Gymnasium vector-env convention), so copy ``i`` of a batch follows exactly the
 same episodes as a single env reset with seed ``s + i`` and given the same actions. Fading is drawn
-in blocks of ``FADING_BLOCK`` slots per copy to amortise generator calls; the draws a copy sees
-depend only on its own history.
+in blocks of :func:`fading_block_slots` slots per copy to amortise generator calls; the draws a copy
+sees depend only on its own history.
+
+Engines: ``engine="kernel"`` (the default) steps with the compiled kernels of :mod:`uav_marl.kernel`;
+``engine="reference"`` with the numpy functions of :mod:`uav_marl.physics`. Both draw the same random
+numbers, so they follow the same episodes (to rounding: within 1e-12 relative, see tests/test_kernel.py).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from uav_marl import physics
+from uav_marl import kernel, physics
 from uav_marl.config import EnvConfig
 
 CHANNEL_AGENT = "channel_agent"
@@ -33,7 +37,18 @@ LAYOUTS: dict[str, tuple[str, ...]] = {
     "triple": (CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT),
 }
 
-FADING_BLOCK = 128
+ENGINES = ("kernel", "reference")
+
+# Fading values drawn ahead per copy: 128 slots up to N x M = 128, fewer slots beyond, so that the
+# block of a copy stays at 128 KiB whatever N and M.
+FADING_BLOCK_VALUES = 128 * 128
+POWER_SOURCES = {"hybrid": kernel.POWER_FROM_CONTINUOUS, "ep": kernel.POWER_AT_MAXIMUM,
+                 "triple": kernel.POWER_FROM_POWER_AGENT}
+
+
+def fading_block_slots(num_users: int, num_channels: int) -> int:
+    """Slots of fading drawn at once per copy (at least 1)."""
+    return max(1, min(128, FADING_BLOCK_VALUES // (num_users * num_channels)))
 
 
 def check_layout(layout: str) -> str:
@@ -101,12 +116,16 @@ class UAVSemComVector:
             ``infos['final_obs']``). With ``autoreset=False`` (the ParallelEnv's B = 1 view, and
             paired evaluation) a finished copy keeps stepping until ``reset`` (it has no data left
             and pays the time penalty); callers mask finished copies out.
+        engine: 'kernel' (compiled, the default) or 'reference' (numpy, uav_marl.physics).
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | None = None,
-                 autoreset: bool = True) -> None:
+                 autoreset: bool = True, engine: str = "kernel") -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs: {num_envs} is out of range; allowed [1, inf)")
+        if engine not in ENGINES:
+            raise ValueError(f"engine: {engine!r} is not allowed; expected one of {', '.join(ENGINES)}")
+        self.engine = engine
         self.config = config if config is not None else EnvConfig()
         self.layout = check_layout(layout)
         self.num_envs = int(num_envs)
@@ -124,6 +143,11 @@ class UAVSemComVector:
         self._cnr_scale = 2.0 / (high_db - low_db)
         self._cnr_offset = -1.0 - self._cnr_scale * (low_db + 10.0 * np.log10(overhead_cnr))
         self._max_steps = cfg.max_steps
+        self._kernel_params = kernel.kernel_params(cfg, POWER_SOURCES[layout], self._cnr_scale, self._cnr_offset)
+        sizes = observation_sizes(cfg)
+        self._obs_channel_size, self._obs_continuous_size = sizes[CHANNEL_AGENT], sizes[CONTINUOUS_AGENT]
+        self._agent_names = frozenset(self.agents)
+        self._joint_channel = isinstance(self._act_spaces[CHANNEL_AGENT], spaces.Discrete)
         self._layout_positions = fixed_user_positions(cfg)
         b, n = self.num_envs, self._n
         self.users_xy_m = np.broadcast_to(self._layout_positions, (b, n, 2)).copy()
@@ -132,9 +156,12 @@ class UAVSemComVector:
         self.step_count = np.zeros(b, dtype=np.int64)
         self.cnr = np.zeros((b, n, self._m))
         self._rngs: list[np.random.Generator] = []
-        self._fading = np.zeros((b, FADING_BLOCK, n, self._m))
-        self._fading_pos = np.full(b, FADING_BLOCK, dtype=np.int64)
+        self._fading_slots = fading_block_slots(n, self._m)
+        self._fading = np.zeros((b, self._fading_slots, n, self._m))
+        self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
+        self._fading_pos = np.full(b, self._fading_slots, dtype=np.int64)
         self._all = np.arange(b)
+        self._no_power_action = np.zeros((b, 0))
         self._needs_reset = True
         self.last_info: dict[str, np.ndarray] = {}
 
@@ -152,10 +179,8 @@ class UAVSemComVector:
         """Reset every copy. ``seed`` int s seeds copy i with s + i; a sequence gives one seed per copy."""
         if seed is not None or not self._rngs:
             self._seed(seed)
-        self._reset_copies(self._all)
         self._needs_reset = False
-        self._draw_cnr(self._all)
-        return self._observations(), {}
+        return self._start_copies(self._all), {}
 
     def _seed(self, seed: int | Sequence[int] | None) -> None:
         if seed is None:
@@ -166,7 +191,7 @@ class UAVSemComVector:
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: expected {self.num_envs} seeds (num_envs), got {len(seeds)}")
             self._rngs = [np.random.default_rng(s) for s in seeds]
-        self._fading_pos[:] = FADING_BLOCK
+        self._fading_pos[:] = self._fading_slots
 
     def _reset_copies(self, idx: np.ndarray) -> None:
         cfg = self.config
@@ -180,15 +205,45 @@ class UAVSemComVector:
             for i in idx:
                 self.users_xy_m[i] = self._rngs[i].uniform(0.0, cfg.area_size_m, size=(self._n, 2))
 
-    def _draw_cnr(self, idx: np.ndarray) -> None:
-        """Next slot's fading for copies ``idx`` and their CNR at the current UAV position."""
-        positions = self._fading_pos[idx]
-        if positions.max() >= FADING_BLOCK:
-            for i in idx[positions >= FADING_BLOCK]:
-                self._fading[i] = physics.rician_power_gain(self._rngs[i], (FADING_BLOCK, self._n, self._m),
+    def _start_copies(self, idx: np.ndarray, observations: dict[str, np.ndarray] | None = None
+                      ) -> dict[str, np.ndarray]:
+        """New episodes for copies ``idx``: their start state and first CNR. Returns the observations:
+        new arrays, ``observations``' rows for the other copies (all rows when it is None)."""
+        self._reset_copies(idx)
+        self._refill_fading(idx)
+        if self.engine == "reference":
+            self._draw_cnr(idx)
+            return self._observations()
+        if observations is None:
+            b = self.num_envs
+            obs_channel = np.empty((b, self._obs_channel_size), np.float32)
+            obs_continuous = np.empty((b, self._obs_continuous_size), np.float32)
+        else:
+            obs_channel, obs_continuous = observations[CHANNEL_AGENT].copy(), observations[CONTINUOUS_AGENT].copy()
+        self.cnr = self.cnr.copy()  # the last step's infos hold the previous array
+        kernel.observe_copies(idx, self._fading, self._fading_db, self._fading_pos, self.uav_xy_m, self.users_xy_m,
+                              self.remaining_bits, self.step_count, self._kernel_params, self.cnr, obs_channel,
+                              obs_continuous)
+        return self._observation_dict(obs_channel, obs_continuous)
+
+    def _refill_fading(self, idx: np.ndarray) -> None:
+        """Draw a new fading block for the copies of ``idx`` that have used up theirs."""
+        slots = self._fading_slots
+        if self._fading_pos[idx].max() >= slots:
+            spent = idx[self._fading_pos[idx] >= slots]
+            for i in spent:
+                self._fading[i] = physics.rician_power_gain(self._rngs[i], (slots, self._n, self._m),
                                                             self.config.rician_k)
-                self._fading_pos[i] = 0
-            positions = self._fading_pos[idx]
+            self._fading_pos[spent] = 0
+            self._update_fading_db(spent)
+
+    def _update_fading_db(self, idx: np.ndarray) -> None:
+        with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
+            self._fading_db[idx] = 10.0 * np.log10(self._fading[idx])
+
+    def _draw_cnr(self, idx: np.ndarray) -> None:
+        """Next slot's fading for copies ``idx`` (refilled) and their CNR at the current UAV position."""
+        positions = self._fading_pos[idx]
         power_gain = self._fading[idx, positions]
         self._fading_pos[idx] = positions + 1
         cfg = self.config
@@ -238,15 +293,19 @@ class UAVSemComVector:
                              f"({(self.num_envs, *single_shape)} for {self.num_envs} copies)")
         if arr.dtype.kind not in "biuf":
             raise ValueError(f"{agent}: action must be numeric, got dtype {arr.dtype}")
+        return arr
+
+    @staticmethod
+    def _require_finite(agent: str, arr: np.ndarray) -> None:
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             where = np.argwhere(~np.isfinite(arr))[0]
             raise ValueError(f"{agent}: action index {tuple(int(i) for i in where[1:])} is "
                              f"{arr[tuple(where)]} (copy {int(where[0])}); NaN and inf are not allowed")
-        return arr
 
     def _continuous(self, agent: str, action: Any) -> np.ndarray:
         space = self._act_spaces[agent]
         arr = self._batched(agent, action, space.shape)
+        self._require_finite(agent, arr)
         # np.minimum/maximum: np.clip's Python wrapper costs more than the work at small B.
         return np.minimum(np.maximum(arr.astype(np.float64, copy=False), -1.0), 1.0)
 
@@ -254,6 +313,7 @@ class UAVSemComVector:
         space = self._act_spaces[CHANNEL_AGENT]
         n, m = self._n, self._m
         arr = self._batched(CHANNEL_AGENT, action, space.shape)
+        self._require_finite(CHANNEL_AGENT, arr)
         if arr.dtype.kind == "f" and np.any(arr != np.round(arr)):
             where = np.argwhere(arr != np.round(arr))[0]
             raise ValueError(f"{CHANNEL_AGENT}: action index {tuple(int(i) for i in where[1:])} is "
@@ -283,6 +343,63 @@ class UAVSemComVector:
         """
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
+        slot_cnr = self.cnr
+        advance = self._advance_compiled if self.engine == "kernel" else self._advance_reference
+        (channel, power_w, eta, rate, delivered, remaining, quality, energy, uav_xy_m, out_of_area, terminated,
+         truncated, channel_reward, continuous_reward), observations = advance(actions)
+        rewards = {CHANNEL_AGENT: channel_reward, CONTINUOUS_AGENT: continuous_reward}
+        if POWER_AGENT in self.agents:
+            rewards[POWER_AGENT] = channel_reward
+        done = terminated | truncated
+        info: dict[str, Any] = {
+            "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining,
+            "cnr": slot_cnr, "channel": channel, "power_w": power_w, "eta": eta,
+            "uav_xy_m": uav_xy_m, "quality": quality, "energy_j": energy,
+            "out_of_area": out_of_area, "mission_time_s": self.step_count * self.config.slot_s,
+            "success": terminated, "done": done,
+        }
+        if self.autoreset and done.any():
+            info["final_obs"] = observations
+            observations = self._start_copies(np.flatnonzero(done), observations)
+        elif done.all():
+            self._needs_reset = True
+        self.last_info = info
+        return observations, rewards, terminated, truncated, info
+
+    def _advance_compiled(self, actions: Mapping[str, Any]) -> tuple[tuple[np.ndarray, ...], dict[str, np.ndarray]]:
+        """One slot with kernel.step_copies; returns what _advance_reference returns."""
+        if actions.keys() != self._agent_names:
+            self._raise_action_error(actions)
+        channel = self._batched(CHANNEL_AGENT, actions[CHANNEL_AGENT], self._act_spaces[CHANNEL_AGENT].shape)
+        if self._joint_channel or channel.dtype.kind == "f":
+            channel = self._decode_channel(channel)
+        else:  # the kernel checks the range
+            channel = channel.astype(np.int64, copy=False)
+        continuous = self._batched(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT],
+                                   self._act_spaces[CONTINUOUS_AGENT].shape).astype(np.float64, copy=False)
+        if self.layout == "triple":
+            power = self._batched(POWER_AGENT, actions[POWER_AGENT],
+                                  self._act_spaces[POWER_AGENT].shape).astype(np.float64, copy=False)
+        else:
+            power = self._no_power_action
+        if not kernel.actions_valid(channel, continuous, power, self._m):
+            self._raise_action_error(actions)
+        self._refill_fading(self._all)
+        out = kernel.step_copies(channel, continuous, power, self.cnr, self.uav_xy_m, self.users_xy_m,
+                                 self.remaining_bits, self.step_count, self._fading, self._fading_db, self._fading_pos,
+                                 self._kernel_params, self._obs_channel_size, self._obs_continuous_size)
+        self.remaining_bits, self.uav_xy_m, self.cnr = out[5], out[8], out[14]
+        return out[:14], self._observation_dict(out[15], out[16])
+
+    def _raise_action_error(self, actions: Mapping[str, Any]) -> None:
+        """Raise decode_actions' ValueError (naming the agent and index) for actions the fast path refused."""
+        self.decode_actions(actions)
+        raise AssertionError("the compiled step refused actions that decode_actions accepts")
+
+    def _advance_reference(self, actions: Mapping[str, Any]) -> tuple[tuple[np.ndarray, ...], dict[str, np.ndarray]]:
+        """One slot with the numpy functions of uav_marl.physics: updates the state and returns the
+        slot's (channel used, power, eta, rate, delivered, remaining, quality, energy, UAV position,
+        out_of_area, terminated, truncated, channel reward, continuous reward) and the observations."""
         cfg = self.config
         decoded = self.decode_actions(actions)
         remaining = self.remaining_bits
@@ -307,30 +424,12 @@ class UAVSemComVector:
         self.step_count += 1
         terminated = np.logical_and.reduce(remaining <= 0.0, axis=-1)
         truncated = ~terminated & (self.step_count >= self._max_steps)
-        base_reward = -cfg.time_penalty_per_s * cfg.slot_s + utility + cfg.fail_penalty * truncated
-        rewards = {CHANNEL_AGENT: base_reward,
-                   CONTINUOUS_AGENT: base_reward + cfg.out_of_area_penalty * out_of_area}
-        if POWER_AGENT in self.agents:
-            rewards[POWER_AGENT] = base_reward
-        done = terminated | truncated
-        info: dict[str, Any] = {
-            "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining,
-            "cnr": self.cnr, "channel": channel, "power_w": decoded["power_w"], "eta": eta,
-            "uav_xy_m": self.uav_xy_m, "quality": quality, "energy_j": energy,
-            "user_utility": per_user_utility, "utility_weight": utility_weight,
-            "out_of_area": out_of_area, "mission_time_s": self.step_count * cfg.slot_s,
-            "success": terminated, "done": done,
-        }
+        channel_reward = -cfg.time_penalty_per_s * cfg.slot_s + utility + cfg.fail_penalty * truncated
+        continuous_reward = channel_reward + cfg.out_of_area_penalty * out_of_area
+        self._refill_fading(self._all)
         self._draw_cnr(self._all)
-        if self.autoreset and done.any():
-            info["final_obs"] = self._observations()
-            finished = np.flatnonzero(done)
-            self._reset_copies(finished)
-            self._draw_cnr(finished)
-        elif done.all():
-            self._needs_reset = True
-        self.last_info = info
-        return self._observations(), rewards, terminated, truncated, info
+        return ((channel, decoded["power_w"], eta, rate, delivered, remaining, quality, energy, self.uav_xy_m,
+                 out_of_area, terminated, truncated, channel_reward, continuous_reward), self._observations())
 
     # Observations ------------------------------------------------------------------------------
     def _features(self) -> tuple[np.ndarray, ...]:
@@ -354,11 +453,13 @@ class UAVSemComVector:
         if cfg.observe_time:
             channel_parts.append(time)
             cont_parts.append(time)
-        obs = {CHANNEL_AGENT: np.concatenate(channel_parts, axis=-1).astype(np.float32)}
-        cont = np.concatenate(cont_parts, axis=-1).astype(np.float32)
-        obs[CONTINUOUS_AGENT] = cont
+        return self._observation_dict(np.concatenate(channel_parts, axis=-1).astype(np.float32),
+                                      np.concatenate(cont_parts, axis=-1).astype(np.float32))
+
+    def _observation_dict(self, channel: np.ndarray, continuous: np.ndarray) -> dict[str, np.ndarray]:
+        obs = {CHANNEL_AGENT: channel, CONTINUOUS_AGENT: continuous}
         if POWER_AGENT in self.agents:
-            obs[POWER_AGENT] = cont.copy()
+            obs[POWER_AGENT] = continuous.copy()
         return obs
 
     def state(self) -> np.ndarray:
@@ -401,3 +502,4 @@ class UAVSemComVector:
             raise ValueError(f"set_state: {len(rngs)} generator states for {self.num_envs} copies")
         self._rngs = rngs
         self._needs_reset = bool(state["needs_reset"])
+        self._update_fading_db(self._all)

@@ -1,0 +1,151 @@
+"""The compiled kernel (uav_marl.kernel, the default engine) against the numpy reference
+(engine='reference', the functions of uav_marl.physics): the same slot from the same state gives the
+same numbers within 1e-12 relative, for every layout, N in {1, 4, 8, 16, 64} and M in {1, 3, 8, 16};
+and the kernels still run where no cache directory can be written."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uav_marl import EnvConfig, UAVSemComVector
+
+ROOT = Path(__file__).resolve().parents[1]
+RTOL = 1e-12
+# Observations are float64 values rounded to float32: 1e-15 apart before rounding, they can land
+# on neighbouring float32 values (at most one float32 step apart for values in [-1, 1]).
+FLOAT32_STEP = float(np.finfo(np.float32).eps)
+NUM_COPIES, NUM_SLOTS = 3, 6
+
+# Options cycled through the cases so that each is met at several N and M.
+OPTIONS = (
+    {},
+    {"randomize_users": True, "observe_time": True, "utility_reward": "per_slot"},
+    {"observe_user_positions": True, "rician_k": 0.0, "path_loss_exponent": 3.0, "quality_weight": 0.1},
+)
+
+
+def scramble_state(state: dict, rng: np.random.Generator, cfg: EnvConfig) -> dict:
+    """A random state: finished users, nearly finished and untouched ones, the UAV anywhere, any slot
+    of the episode, and users 0 and 1 with the same CNR (a tie of received power under equal power)."""
+    remaining = state["remaining_bits"]
+    kind = rng.integers(0, 3, remaining.shape)
+    remaining[:] = np.where(kind == 0, 0.0, np.where(kind == 1, rng.uniform(0.0, 2e6, remaining.shape), cfg.data_bits))
+    state["uav_xy_m"][:] = rng.uniform(0.0, cfg.area_size_m, state["uav_xy_m"].shape)
+    state["step_count"][:] = rng.integers(0, cfg.max_steps, state["step_count"].shape)
+    if cfg.num_users > 1:
+        state["cnr"][:, 1] = state["cnr"][:, 0]
+    return state
+
+
+def random_actions(sim: UAVSemComVector, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Channels 0..M and continuous values partly outside [-1, 1], half of them on -1, 0 or 1 (equal
+    powers, the SIC tie-break)."""
+    actions = {}
+    for agent in sim.agents:
+        space = sim.action_space(agent)
+        if hasattr(space, "nvec"):
+            actions[agent] = rng.integers(0, space.nvec, (sim.num_envs, len(space.nvec)))
+        else:
+            values = rng.uniform(-1.3, 1.3, (sim.num_envs, *space.shape))
+            actions[agent] = np.where(rng.random(values.shape) < 0.5, np.round(values), values).astype(np.float32)
+    return actions
+
+
+def assert_same_slot(reference: tuple, compiled: tuple, where: str) -> None:
+    ref_obs, ref_rewards, ref_terminated, ref_truncated, ref_info = reference
+    obs, rewards, terminated, truncated, info = compiled
+    np.testing.assert_array_equal(terminated, ref_terminated, err_msg=where)
+    np.testing.assert_array_equal(truncated, ref_truncated, err_msg=where)
+    for agent, value in ref_rewards.items():
+        np.testing.assert_allclose(rewards[agent], value, rtol=RTOL, atol=0, err_msg=f"{where}: reward {agent}")
+    assert info.keys() == ref_info.keys(), where
+    observation_sets = [(obs, ref_obs, "obs")]
+    if "final_obs" in ref_info:
+        observation_sets.append((info["final_obs"], ref_info["final_obs"], "final_obs"))
+    for got, expected, name in observation_sets:
+        assert got.keys() == expected.keys()
+        for agent, value in expected.items():
+            assert got[agent].dtype == np.float32
+            np.testing.assert_allclose(got[agent], value, rtol=0, atol=FLOAT32_STEP, err_msg=f"{where}: {name} {agent}")
+    for key, value in ref_info.items():
+        if key == "final_obs":
+            continue
+        assert info[key].dtype == value.dtype, f"{where}: {key}"
+        if value.dtype.kind == "f":
+            np.testing.assert_allclose(info[key], value, rtol=RTOL, atol=0, err_msg=f"{where}: {key}")
+        else:
+            np.testing.assert_array_equal(info[key], value, err_msg=f"{where}: {key}")
+
+
+@pytest.mark.parametrize("layout", ["hybrid", "ep", "triple"])
+@pytest.mark.parametrize("num_users", [1, 4, 8, 16, 64])
+@pytest.mark.parametrize("num_channels", [1, 3, 8, 16])
+def test_kernel_matches_reference(layout, num_users, num_channels):
+    """Each slot starts both engines from the same random state (the reference's, copied into the
+    kernel's simulator) and compares every output; short episodes so that autoreset, termination
+    and truncation all occur."""
+    options = OPTIONS[(num_users + num_channels) % len(OPTIONS)]
+    cfg = EnvConfig(num_users=num_users, num_channels=num_channels, ref_gain_db=-30.0, data_bits=20e6,
+                    max_time_s=5.0, **options)
+    reference = UAVSemComVector(NUM_COPIES, layout, cfg, engine="reference")
+    compiled = UAVSemComVector(NUM_COPIES, layout, cfg, engine="kernel")
+    seed = 1000 * num_users + num_channels
+    rng = np.random.default_rng(seed)
+    ref_obs, _ = reference.reset(seed=seed)
+    obs, _ = compiled.reset(seed=seed)
+    for agent, value in ref_obs.items():
+        np.testing.assert_allclose(obs[agent], value, rtol=0, atol=FLOAT32_STEP, err_msg=f"reset {agent}")
+    for slot in range(NUM_SLOTS):
+        reference.set_state(scramble_state(reference.get_state(), rng, cfg) if slot % 2 == 0 else reference.get_state())
+        compiled.set_state(reference.get_state())
+        actions = random_actions(reference, rng)
+        assert_same_slot(reference.step(actions), compiled.step(actions), f"slot {slot}")
+        np.testing.assert_allclose(compiled.cnr, reference.cnr, rtol=RTOL, atol=0)
+
+
+def test_engine_is_checked():
+    with pytest.raises(ValueError, match="engine"):
+        UAVSemComVector(1, "hybrid", engine="numba")
+
+
+STEP_SCRIPT = """
+import uav_marl
+from uav_marl import kernel
+env = uav_marl.parallel_env("hybrid")
+env.reset(seed=0)
+env.step({a: env.action_space(a).sample() for a in env.agents})
+print(uav_marl.__file__, type(kernel.step_copies._cache).__name__, sum(kernel.step_copies.stats.cache_hits.values()))
+"""
+
+
+def run_step_script(site: Path, cache_home: str) -> str:
+    env = {key: value for key, value in os.environ.items() if key != "NUMBA_CACHE_DIR"}
+    env.update(PYTHONPATH=str(site), XDG_CACHE_HOME=cache_home)
+    done = subprocess.run([sys.executable, "-c", STEP_SCRIPT], capture_output=True, text=True, timeout=300,
+                          env=env, cwd=site)
+    assert done.returncode == 0, done.stderr
+    module_file, cache_type, hits = done.stdout.split()
+    assert Path(module_file).is_relative_to(site)
+    return [cache_type, hits]
+
+
+def test_kernels_run_from_a_read_only_install(tmp_path):
+    """No writable __pycache__ beside the sources (a read-only site-packages): the kernels are cached in
+    the user cache directory and loaded from there by the next process; with no writable location at
+    all they are compiled in the process and the env still steps."""
+    site = tmp_path / "site"
+    shutil.copytree(ROOT / "uav_marl", site / "uav_marl", ignore=shutil.ignore_patterns("__pycache__"))
+    (site / "uav_marl" / "__pycache__").write_text("")  # a file: no cache directory can be made there
+    assert run_step_script(site, "/proc/no-cache-here") == ["NullCache", "0"]
+    cache_home = tmp_path / "cache"
+    assert run_step_script(site, str(cache_home))[0] == "FunctionCache"
+    assert any((cache_home / "numba").rglob("*.nbi"))
+    cache_type, hits = run_step_script(site, str(cache_home))
+    assert cache_type == "FunctionCache" and int(hits) > 0

@@ -1,0 +1,312 @@
+"""Compiled step of the batched simulator: the hot path of :meth:`UAVSemComVector.step` in numba.
+
+A step is dozens of numpy calls on arrays of a few dozen numbers, so numpy's per-call cost, not the
+arithmetic, sets its speed. These kernels do the same work in one pass over the copies: they map the
+normalised actions, compute the NOMA SIC SINR of eq. (8), the rates of eq. (9), the delivery of
+eq. (13), the utility of eqs. (2), (11), (12) and (14), the rewards of eqs. (16) and (19), the UAV
+move of eq. (18), the episode end, the next slot's CNR of eqs. (3), (4), (6), (7) and the
+observations. ``uav_marl.physics`` stays the readable reference of every equation;
+``tests/test_kernel.py`` checks that both give the same numbers.
+
+Randomness stays outside: the Rician fading is drawn with each copy's numpy generator in blocks
+(``UAVSemComVector._refill_fading``) and the kernels only read the block, so the random stream is the
+reference's. Kernels are compiled on first use and cached on disk: in ``NUMBA_CACHE_DIR`` when it is
+set, else next to this file, else (read-only install) in numba's per-user cache directory; where no
+location is writable they are compiled again in every process.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from uav_marl import physics
+from uav_marl.config import EnvConfig
+
+# Where the transmit powers come from, by layout.
+POWER_FROM_CONTINUOUS = 0  # 'hybrid': indices N..2N-1 of the continuous action
+POWER_AT_MAXIMUM = 1  # 'ep': every user at P_max
+POWER_FROM_POWER_AGENT = 2  # 'triple': the power agent's action
+
+# Positions in the parameter vector the kernels read (one float64 array: one argument to pass).
+(ETA_MIN, ETA_SPAN, MAX_POWER_W, MAX_MOVE_M, AREA_SIZE_M, TWO_OVER_AREA, HEIGHT_SQ_M2, REF_GAIN,
+ NEG_HALF_PATH_LOSS_EXPONENT, INV_NOISE_POWER, CNR_DB_AT_1M, BANDWIDTH_HZ, SLOT_S, DATA_BITS, INV_DATA_BITS,
+ W1, W2, W3, W4, ENERGY_AT_FULL_SCALE_J, QUALITY_WEIGHT, ENERGY_WEIGHT, TIME_REWARD, FAIL_PENALTY, OUT_OF_AREA_PENALTY,
+ MAX_STEPS, PER_BIT_UTILITY, POWER_SOURCE, CNR_OBS_SCALE, CNR_OBS_OFFSET, OBSERVES_POSITIONS,
+ OBSERVES_TIME, NUM_PARAMS) = range(33)
+INV_LN2 = 1.0 / math.log(2.0)
+INV_LN10 = 1.0 / math.log(10.0)
+
+def _compiled(function):
+    """numba.njit with the on-disk cache, or without it where numba finds no writable cache location."""
+    try:
+        return numba.njit(cache=True)(function)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(function)
+
+
+def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cnr_obs_offset: float) -> np.ndarray:
+    """The kernels' float64 parameter vector, each constant computed as the numpy reference computes it."""
+    cfg = config
+    params = np.zeros(NUM_PARAMS)
+    params[ETA_MIN] = cfg.eta_min
+    params[ETA_SPAN] = 1.0 - cfg.eta_min
+    params[MAX_POWER_W] = cfg.max_power_w
+    params[MAX_MOVE_M] = cfg.max_move_m
+    params[AREA_SIZE_M] = cfg.area_size_m
+    params[TWO_OVER_AREA] = 2.0 / cfg.area_size_m
+    params[HEIGHT_SQ_M2] = float(cfg.uav_height_m) ** 2
+    params[REF_GAIN] = cfg.ref_gain
+    params[NEG_HALF_PATH_LOSS_EXPONENT] = -0.5 * float(cfg.path_loss_exponent)
+    params[INV_NOISE_POWER] = 1.0 / cfg.noise_power_w
+    params[CNR_DB_AT_1M] = 10.0 * math.log10(cfg.ref_gain / cfg.noise_power_w)
+    params[BANDWIDTH_HZ] = cfg.bandwidth_hz
+    params[SLOT_S] = cfg.slot_s
+    params[DATA_BITS] = cfg.data_bits
+    params[INV_DATA_BITS] = 1.0 / cfg.data_bits
+    params[W1:W4 + 1] = cfg.quality_weights
+    # eq. (12) is E(eta) = E(1) eta^2.
+    params[ENERGY_AT_FULL_SCALE_J] = physics.computation_energy_j(
+        1.0, cfg.latent_size, cfg.enc_coeff, cfg.enc_freq_hz, cfg.enc_cycles, cfg.dec_coeff, cfg.dec_freq_hz,
+        cfg.dec_cycles)
+    params[QUALITY_WEIGHT] = cfg.quality_weight
+    params[ENERGY_WEIGHT] = 1.0 - cfg.quality_weight
+    params[TIME_REWARD] = -cfg.time_penalty_per_s * cfg.slot_s
+    params[FAIL_PENALTY] = cfg.fail_penalty
+    params[OUT_OF_AREA_PENALTY] = cfg.out_of_area_penalty
+    params[MAX_STEPS] = cfg.max_steps
+    params[PER_BIT_UTILITY] = cfg.utility_reward == "per_bit"
+    params[POWER_SOURCE] = power_source
+    params[CNR_OBS_SCALE] = cnr_obs_scale
+    params[CNR_OBS_OFFSET] = cnr_obs_offset
+    params[OBSERVES_POSITIONS] = cfg.observes_positions
+    params[OBSERVES_TIME] = cfg.observe_time
+    return params
+
+
+@_compiled
+def _decoded_before(power_a: float, received_a: float, power_b: float, received_b: float) -> bool:
+    """SIC order of eq. (8): higher transmit power first, then higher received power (then lower index)."""
+    return power_a > power_b or (power_a == power_b and received_a > received_b)
+
+
+@_compiled
+def _noma_sinr_of_copy(power, received, channel, num_channels, order, bucket_start, sinr):
+    """eq. (8) for one copy: gamma_n = p_n Gamma_n / (1 + sum of p_i Gamma_i over the users i of n's
+    channel decoded after n). The users are bucketed by channel (index order kept), each bucket is
+    put in SIC order by insertion sort (stable, so ties keep index order as in physics.noma_sinr),
+    and the interference is the running sum from the last-decoded user back. Unscheduled users
+    (channel 0) have zero received power, hence zero SINR.
+
+    power, received, sinr: (N,) W, W/W-normalised received power p Gamma, linear SINR (written).
+    channel: (N,) ints 0..M. order: (N,) and bucket_start: (M + 2,) int scratch arrays.
+    """
+    num_users = channel.shape[0]
+    bucket_start[:] = 0
+    for n in range(num_users):
+        bucket_start[channel[n] + 1] += 1
+    for c in range(num_channels + 1):
+        bucket_start[c + 1] += bucket_start[c]
+    for n in range(num_users):  # bucket_start[c] walks through bucket c - 1 while filling it
+        c = channel[n]
+        order[bucket_start[c]] = n
+        bucket_start[c] += 1
+    lo = 0
+    for c in range(num_channels + 1):
+        hi = bucket_start[c]
+        for k in range(lo + 1, hi):
+            user = order[k]
+            j = k - 1
+            while j >= lo and _decoded_before(power[user], received[user], power[order[j]], received[order[j]]):
+                order[j + 1] = order[j]
+                j -= 1
+            order[j + 1] = user
+        decoded_later = 0.0
+        for k in range(hi - 1, lo - 1, -1):
+            user = order[k]
+            sinr[user] = received[user] / (1.0 + decoded_later)
+            decoded_later += received[user]
+        lo = hi
+
+
+@_compiled
+def _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
+                       cnr, obs_channel, obs_continuous):
+    """Row b of the CNR at the UAV's position with the next slot of the fading block, and of the
+    observations (layout in uav_marl.env).
+
+    CNR, eqs. (3), (4), (6), (7): Gamma_{n,m} = beta_0 d_n^(-alpha) |g_{n,m}|^2 / sigma^2 with
+    d_n^2 = dx^2 + dy^2 + H^2; d^(-alpha) = exp(-alpha/2 ln d^2), whose logarithm also gives the
+    observed CNR in dB as 10 log10(beta_0 / sigma^2) - 5 alpha log10(d^2) + 10 log10 |g|^2 (the last
+    term drawn in bulk with the block): one logarithm per user instead of one per (user, channel).
+    Observations: U_res / U, the CNR in dB mapped to [-1, 1], the UAV (and user) positions
+    2 x / L - 1, and t / T_max; float64 arithmetic rounded to float32.
+
+    fading, fading_db: (B, S, N, M) power gains |g|^2 drawn ahead and 10 log10 of them;
+    fading_pos: (B,) next slot (advanced). uav_xy_m: (B, 2), users_xy_m: (B, N, 2), m.
+    remaining_bits: (B, N); step_count: (B,). cnr: (B, N, M) 1/W and the observations: row b written.
+    """
+    num_users, num_channels = cnr.shape[1], cnr.shape[2]
+    slot = fading_pos[b]
+    fading_pos[b] = slot + 1
+    k = num_users
+    for n in range(num_users):
+        residual = remaining_bits[b, n] / params[DATA_BITS]
+        obs_channel[b, n] = residual
+        obs_continuous[b, n] = residual
+        dx = users_xy_m[b, n, 0] - uav_xy_m[b, 0]
+        dy = users_xy_m[b, n, 1] - uav_xy_m[b, 1]
+        log_distance_sq = math.log((dx * dx + dy * dy) + params[HEIGHT_SQ_M2])
+        beta = params[REF_GAIN] * math.exp(params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq)
+        user_db = params[CNR_DB_AT_1M] + 10.0 * INV_LN10 * params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq
+        for m in range(num_channels):
+            cnr[b, n, m] = beta * fading[b, slot, n, m] * params[INV_NOISE_POWER]
+            value = params[CNR_OBS_SCALE] * (user_db + fading_db[b, slot, n, m]) + params[CNR_OBS_OFFSET]
+            obs_channel[b, k] = min(max(value, -1.0), 1.0)
+            obs_continuous[b, k] = obs_channel[b, k]
+            k += 1
+    elapsed = step_count[b] / params[MAX_STEPS]
+    if params[OBSERVES_TIME]:
+        obs_channel[b, k] = elapsed
+    for axis in range(2):
+        obs_continuous[b, k + axis] = uav_xy_m[b, axis] * params[TWO_OVER_AREA] - 1.0
+    k += 2
+    if params[OBSERVES_POSITIONS]:
+        for n in range(num_users):
+            for axis in range(2):
+                obs_continuous[b, k] = users_xy_m[b, n, axis] * params[TWO_OVER_AREA] - 1.0
+                k += 1
+    if params[OBSERVES_TIME]:
+        obs_continuous[b, k] = elapsed
+
+
+@_compiled
+def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
+                   cnr, obs_channel, obs_continuous):
+    """Draw the CNR of the given copies (reset ones) and write their observation rows, in place.
+
+    copies: (K,) int copy indices, each with a fading slot left. Other arrays as in step_copies.
+    """
+    for b in copies:
+        _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count,
+                           params, cnr, obs_channel, obs_continuous)
+
+
+@_compiled
+def actions_valid(channel_action, continuous_action, power_action, num_channels):
+    """Whether every channel lies in 0..M and every continuous value is finite (what decode_actions
+    checks beyond shapes and dtypes); arrays as in step_copies."""
+    for b in range(channel_action.shape[0]):
+        for n in range(channel_action.shape[1]):
+            if channel_action[b, n] < 0 or channel_action[b, n] > num_channels:
+                return False
+        for j in range(continuous_action.shape[1]):
+            if not math.isfinite(continuous_action[b, j]):
+                return False
+        for j in range(power_action.shape[1]):
+            if not math.isfinite(power_action[b, j]):
+                return False
+    return True
+
+
+@_compiled
+def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits,
+                step_count, fading, fading_db, fading_pos, params, obs_channel_size, obs_continuous_size):
+    """One slot of every copy (the dynamics of uav_marl.env's spec) for actions that passed actions_valid.
+
+    Args:
+        channel_action: (B, N) int64 channels 0..M (0 = not scheduled).
+        continuous_action: (B, C) float64 normalised continuous action (clipped to [-1, 1] here).
+        power_action: (B, N) float64 power agent action ('triple'), (B, 0) otherwise.
+        cnr: (B, N, M) this slot's CNR, 1/W. uav_xy_m: (B, 2), users_xy_m: (B, N, 2), m.
+        remaining_bits: (B, N) bits. step_count: (B,) int64 slots so far (incremented in place).
+        fading, fading_db: (B, S, N, M) fading power gains and 10 log10 of them; fading_pos: (B,)
+            next slot, each < S (advanced).
+        params: kernel_params(...). obs_*_size: observation lengths.
+
+    Returns:
+        Per-user (B, N) arrays: channel used, power W, eta, rate bit/s, delivered bits, remaining
+        bits, quality, energy J; the new UAV position (B, 2) m; (B,) out_of_area, terminated,
+        truncated; (B,) rewards of the channel and of the continuous agent; the next slot's CNR
+        (B, N, M); float32 observations of the channel and of the continuous agent.
+    """
+    num_copies, num_users = channel_action.shape
+    num_channels = cnr.shape[2]
+    used_channel = np.zeros((num_copies, num_users), np.int64)
+    power_w = np.empty((num_copies, num_users))
+    eta = np.empty((num_copies, num_users))
+    rate_bps = np.empty((num_copies, num_users))
+    delivered_bits = np.empty((num_copies, num_users))
+    remaining_after = np.empty((num_copies, num_users))
+    quality = np.empty((num_copies, num_users))
+    energy_j = np.empty((num_copies, num_users))
+    uav_after = np.empty((num_copies, 2))
+    out_of_area = np.zeros(num_copies, np.bool_)
+    terminated = np.zeros(num_copies, np.bool_)
+    truncated = np.zeros(num_copies, np.bool_)
+    channel_reward = np.empty(num_copies)
+    continuous_reward = np.empty(num_copies)
+    next_cnr = np.empty_like(cnr)
+    obs_channel = np.empty((num_copies, obs_channel_size), np.float32)
+    obs_continuous = np.empty((num_copies, obs_continuous_size), np.float32)
+    received = np.empty(num_users)
+    sinr = np.empty(num_users)
+    order = np.empty(num_users, np.int64)
+    bucket_start = np.empty(num_channels + 2, np.int64)
+    power_source = int(params[POWER_SOURCE])
+    for b in range(num_copies):
+        # Action mapping (decode_actions): [-1, 1] -> eta in [eta_min, 1], p in [0, P_max], move in m.
+        for n in range(num_users):
+            unit_eta = min(max(continuous_action[b, n], -1.0), 1.0)
+            eta[b, n] = params[ETA_MIN] + 0.5 * (unit_eta + 1.0) * params[ETA_SPAN]
+            if power_source == POWER_FROM_CONTINUOUS:
+                unit = min(max(continuous_action[b, num_users + n], -1.0), 1.0)
+            elif power_source == POWER_FROM_POWER_AGENT:
+                unit = min(max(power_action[b, n], -1.0), 1.0)
+            else:
+                unit = 1.0
+            power_w[b, n] = 0.5 * (unit + 1.0) * params[MAX_POWER_W]
+            # Users that have finished no longer transmit (they would only add interference).
+            if remaining_bits[b, n] > 0.0:
+                used_channel[b, n] = channel_action[b, n]
+            c = used_channel[b, n]
+            received[n] = power_w[b, n] * cnr[b, n, c - 1] if c > 0 else 0.0
+        _noma_sinr_of_copy(power_w[b], received, used_channel[b], num_channels, order, bucket_start, sinr)
+        utility = 0.0
+        all_delivered = True
+        for n in range(num_users):
+            # eq. (9), log2 x = ln x / ln 2 (ln is the cheaper call); unscheduled users have rate 0.
+            rate_bps[b, n] = params[BANDWIDTH_HZ] * (math.log(1.0 + sinr[n]) * INV_LN2) if sinr[n] > 0.0 else 0.0
+            delivered = min(rate_bps[b, n] * params[SLOT_S], remaining_bits[b, n])  # eq. (13)
+            delivered_bits[b, n] = delivered
+            remaining_after[b, n] = remaining_bits[b, n] - delivered
+            all_delivered = all_delivered and remaining_after[b, n] <= 0.0
+            scale = eta[b, n]
+            quality[b, n] = params[W1] * math.log(params[W2] / scale + params[W3]) + params[W4]  # eq. (2)
+            energy_j[b, n] = params[ENERGY_AT_FULL_SCALE_J] * scale * scale  # eq. (12)
+            per_user_utility = params[QUALITY_WEIGHT] * quality[b, n] - params[ENERGY_WEIGHT] * energy_j[b, n]
+            # per_bit: eq. (11) spread over the slots by the share of U delivered; per_slot: eq. (14).
+            utility += delivered * per_user_utility if params[PER_BIT_UTILITY] else per_user_utility
+        if params[PER_BIT_UTILITY]:
+            utility *= params[INV_DATA_BITS]
+        # eq. (18): move, clipped to the area; a move that would leave it is penalised (eq. 19).
+        leaves = False
+        for axis in range(2):
+            unit_move = min(max(continuous_action[b, continuous_action.shape[1] - 2 + axis], -1.0), 1.0)
+            target = uav_xy_m[b, axis] + unit_move * params[MAX_MOVE_M]
+            leaves = leaves or target < 0.0 or target > params[AREA_SIZE_M]
+            uav_after[b, axis] = min(max(target, 0.0), params[AREA_SIZE_M])
+        out_of_area[b] = leaves
+        step_count[b] += 1
+        terminated[b] = all_delivered
+        truncated[b] = not all_delivered and step_count[b] >= params[MAX_STEPS]
+        # eqs. (16), (19): time cost + utility, r_fail when T_max ends the mission with data left.
+        channel_reward[b] = params[TIME_REWARD] + utility + params[FAIL_PENALTY] * truncated[b]
+        continuous_reward[b] = channel_reward[b] + params[OUT_OF_AREA_PENALTY] * leaves
+        _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after, step_count,
+                           params, next_cnr, obs_channel, obs_continuous)
+    return (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, uav_after,
+            out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr, obs_channel,
+            obs_continuous)
