@@ -1,7 +1,7 @@
 # Default EnvConfig: Table I of the paper plus documented choices (docs/model.md).
 # Every key is an EnvConfig field; unknown keys are errors. Units are in the names.
-num_users: 5  # N, ground users; allowed [1, 16]
-num_channels: 3  # M, orthogonal channels shared by NOMA; allowed [1, 8]
+num_users: 5  # N, ground users; allowed [1, 64]
+num_channels: 3  # M, orthogonal channels shared by NOMA; allowed [1, 16]
 area_size_m: 200.0  # L, side of the square area [0, L] x [0, L]; allowed (0, inf)
 uav_height_m: 100.0  # H, fixed UAV altitude; allowed (0, inf)
 uav_start_xy_m: [0.0, 0.0]  # UAV start (base station), inside the area; allowed [0, inf)
