@@ -16,7 +16,7 @@ from uav_marl.vector import LAYOUTS, UAVSemComVector, check_layout
 ENV_NAME = "uav_semcom_v0"
 # Info arrays of every step (out_of_area is added as a bool; mission_time_s and success at the last step).
 STEP_INFO_ARRAYS = ("rate_bps", "delivered_bits", "remaining_bits", "cnr", "channel", "power_w", "eta", "uav_xy_m",
-                      "quality", "energy_j")
+                    "quality", "energy_j", "user_utility", "utility_weight")
 
 
 class UAVSemComEnv(ParallelEnv):

@@ -228,7 +228,8 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
 
     Returns:
         Per-user (B, N) arrays: channel used, power W, eta, rate bit/s, delivered bits, remaining
-        bits, quality, energy J; the new UAV position (B, 2) m; (B,) out_of_area, terminated,
+        bits, quality, energy J, utility lambda Q - (1 - lambda) E and its weight in r_u (delivered / U
+        with per_bit, 1 with per_slot); the new UAV position (B, 2) m; (B,) out_of_area, terminated,
         truncated; (B,) rewards of the channel and of the continuous agent; the next slot's CNR
         (B, N, M); float32 observations of the channel and of the continuous agent.
     """
@@ -242,6 +243,8 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
     remaining_after = np.empty((num_copies, num_users))
     quality = np.empty((num_copies, num_users))
     energy_j = np.empty((num_copies, num_users))
+    user_utility = np.empty((num_copies, num_users))
+    utility_weight = np.empty((num_copies, num_users))
     uav_after = np.empty((num_copies, 2))
     out_of_area = np.zeros(num_copies, np.bool_)
     terminated = np.zeros(num_copies, np.bool_)
@@ -286,11 +289,10 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
             scale = eta[b, n]
             quality[b, n] = params[W1] * math.log(params[W2] / scale + params[W3]) + params[W4]  # eq. (2)
             energy_j[b, n] = params[ENERGY_AT_FULL_SCALE_J] * scale * scale  # eq. (12)
-            per_user_utility = params[QUALITY_WEIGHT] * quality[b, n] - params[ENERGY_WEIGHT] * energy_j[b, n]
+            user_utility[b, n] = params[QUALITY_WEIGHT] * quality[b, n] - params[ENERGY_WEIGHT] * energy_j[b, n]
             # per_bit: eq. (11) spread over the slots by the share of U delivered; per_slot: eq. (14).
-            utility += delivered * per_user_utility if params[PER_BIT_UTILITY] else per_user_utility
-        if params[PER_BIT_UTILITY]:
-            utility *= params[INV_DATA_BITS]
+            utility_weight[b, n] = delivered * params[INV_DATA_BITS] if params[PER_BIT_UTILITY] else 1.0
+            utility += utility_weight[b, n] * user_utility[b, n]
         # eq. (18): move, clipped to the area; a move that would leave it is penalised (eq. 19).
         leaves = False
         for axis in range(2):
@@ -307,6 +309,6 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
         continuous_reward[b] = channel_reward[b] + params[OUT_OF_AREA_PENALTY] * leaves
         _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after, step_count,
                            params, next_cnr, obs_channel, obs_continuous)
-    return (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, uav_after,
-            out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr, obs_channel,
-            obs_continuous)
+    return (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, user_utility,
+            utility_weight, uav_after, out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr,
+            obs_channel, obs_continuous)

@@ -345,8 +345,8 @@ class UAVSemComVector:
             raise RuntimeError("call reset() before step()")
         slot_cnr = self.cnr
         advance = self._advance_compiled if self.engine == "kernel" else self._advance_reference
-        (channel, power_w, eta, rate, delivered, remaining, quality, energy, uav_xy_m, out_of_area, terminated,
-         truncated, channel_reward, continuous_reward), observations = advance(actions)
+        (channel, power_w, eta, rate, delivered, remaining, quality, energy, user_utility, utility_weight, uav_xy_m,
+         out_of_area, terminated, truncated, channel_reward, continuous_reward), observations = advance(actions)
         rewards = {CHANNEL_AGENT: channel_reward, CONTINUOUS_AGENT: continuous_reward}
         if POWER_AGENT in self.agents:
             rewards[POWER_AGENT] = channel_reward
@@ -355,7 +355,8 @@ class UAVSemComVector:
             "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining,
             "cnr": slot_cnr, "channel": channel, "power_w": power_w, "eta": eta,
             "uav_xy_m": uav_xy_m, "quality": quality, "energy_j": energy,
-            "out_of_area": out_of_area, "mission_time_s": self.step_count * self.config.slot_s,
+            "user_utility": user_utility, "utility_weight": utility_weight, "out_of_area": out_of_area,
+            "mission_time_s": self.step_count * self.config.slot_s,
             "success": terminated, "done": done,
         }
         if self.autoreset and done.any():
@@ -388,8 +389,8 @@ class UAVSemComVector:
         out = kernel.step_copies(channel, continuous, power, self.cnr, self.uav_xy_m, self.users_xy_m,
                                  self.remaining_bits, self.step_count, self._fading, self._fading_db, self._fading_pos,
                                  self._kernel_params, self._obs_channel_size, self._obs_continuous_size)
-        self.remaining_bits, self.uav_xy_m, self.cnr = out[5], out[8], out[14]
-        return out[:14], self._observation_dict(out[15], out[16])
+        self.remaining_bits, self.uav_xy_m, self.cnr = out[5], out[10], out[16]
+        return out[:16], self._observation_dict(out[17], out[18])
 
     def _raise_action_error(self, actions: Mapping[str, Any]) -> None:
         """Raise decode_actions' ValueError (naming the agent and index) for actions the fast path refused."""
@@ -398,8 +399,9 @@ class UAVSemComVector:
 
     def _advance_reference(self, actions: Mapping[str, Any]) -> tuple[tuple[np.ndarray, ...], dict[str, np.ndarray]]:
         """One slot with the numpy functions of uav_marl.physics: updates the state and returns the
-        slot's (channel used, power, eta, rate, delivered, remaining, quality, energy, UAV position,
-        out_of_area, terminated, truncated, channel reward, continuous reward) and the observations."""
+        slot's (channel used, power, eta, rate, delivered, remaining, quality, energy, user utility,
+        utility weight, UAV position, out_of_area, terminated, truncated, channel reward, continuous
+        reward) and the observations."""
         cfg = self.config
         decoded = self.decode_actions(actions)
         remaining = self.remaining_bits
@@ -428,8 +430,9 @@ class UAVSemComVector:
         continuous_reward = channel_reward + cfg.out_of_area_penalty * out_of_area
         self._refill_fading(self._all)
         self._draw_cnr(self._all)
-        return ((channel, decoded["power_w"], eta, rate, delivered, remaining, quality, energy, self.uav_xy_m,
-                 out_of_area, terminated, truncated, channel_reward, continuous_reward), self._observations())
+        return ((channel, decoded["power_w"], eta, rate, delivered, remaining, quality, energy, per_user_utility,
+                 utility_weight, self.uav_xy_m, out_of_area, terminated, truncated, channel_reward, continuous_reward),
+                self._observations())
 
     # Observations ------------------------------------------------------------------------------
     def _features(self) -> tuple[np.ndarray, ...]:
