@@ -1,5 +1,6 @@
-"""PettingZoo's own API checks on every layout, N in {4, 5, 8} and both channel action forms,
-plus space identity, observation bounds, rendering and importing without torch."""
+"""PettingZoo's own API checks on every layout, N in {4, 5, 8} (M = 3) with both channel action forms
+and N = 64, M = 16 (the largest, MultiDiscrete only), plus space identity, observation bounds,
+rendering and importing without torch."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from uav_marl import uav_semcom_v0
 LAYOUTS = ("hybrid", "ep", "triple")
 NUM_USERS = (4, 5, 8)
 CHANNEL_ACTIONS = ("multidiscrete", "joint")
-GRID = [(layout, n, form) for layout in LAYOUTS for n in NUM_USERS for form in CHANNEL_ACTIONS]
+GRID = [(layout, n, 3, form) for layout in LAYOUTS for n in NUM_USERS for form in CHANNEL_ACTIONS]
+GRID += [(layout, 64, 16, "multidiscrete") for layout in LAYOUTS]  # joint: (M+1)^N codes are refused
 
 # PettingZoo warns about choices that are deliberate here: descriptive agent names, agents with
 # different spaces (the paper's hybrid action), MultiDiscrete actions. Any other warning fails a test.
@@ -55,45 +57,45 @@ class no_unexpected_warnings:
         return False
 
 
-def make_kwargs(n, form, **extra):
+def make_kwargs(n, m, form, **extra):
     # A short T_max so the checks run through whole episodes, truncation included.
-    return {"num_users": n, "channel_action": form, "max_time_s": 12.0, **extra}
+    return {"num_users": n, "num_channels": m, "channel_action": form, "max_time_s": 12.0, **extra}
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_parallel_api(layout, n, form):
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_parallel_api(layout, n, m, form):
     with no_unexpected_warnings():
-        parallel_api_test(uav_marl.parallel_env(layout, **make_kwargs(n, form)), num_cycles=30)
+        parallel_api_test(uav_marl.parallel_env(layout, **make_kwargs(n, m, form)), num_cycles=30)
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_aec_api(layout, n, form):
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_aec_api(layout, n, m, form):
     with no_unexpected_warnings():
-        api_test(parallel_to_aec(uav_marl.parallel_env(layout, **make_kwargs(n, form))), num_cycles=30)
-        api_test(uav_marl.env(layout, **make_kwargs(n, form)), num_cycles=30)
+        api_test(parallel_to_aec(uav_marl.parallel_env(layout, **make_kwargs(n, m, form))), num_cycles=30)
+        api_test(uav_marl.env(layout, **make_kwargs(n, m, form)), num_cycles=30)
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_aec_seed(layout, n, form):
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_aec_seed(layout, n, m, form):
     with no_unexpected_warnings():
-        seed_test(lambda: uav_marl.env(layout, **make_kwargs(n, form)), num_cycles=30)
+        seed_test(lambda: uav_marl.env(layout, **make_kwargs(n, m, form)), num_cycles=30)
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_state(layout, n, form):
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_state(layout, n, m, form):
     with no_unexpected_warnings():
-        state_test(uav_marl.env(layout, **make_kwargs(n, form)), uav_marl.parallel_env(layout, **make_kwargs(n, form)),
-                   num_cycles=20)
-    env = uav_marl.parallel_env(layout, **make_kwargs(n, form))
+        state_test(uav_marl.env(layout, **make_kwargs(n, m, form)),
+                   uav_marl.parallel_env(layout, **make_kwargs(n, m, form)), num_cycles=20)
+    env = uav_marl.parallel_env(layout, **make_kwargs(n, m, form))
     env.reset(seed=0)
-    assert env.state().shape == env.state_space.shape == (n + n * 3 + 2 + 2 * n + 1,)
+    assert env.state().shape == env.state_space.shape == (n + n * m + 2 + 2 * n + 1,)
     assert env.state().dtype == np.float32
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_api_with_termination(layout, n, form):
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_api_with_termination(layout, n, m, form):
     """Episodes that end by termination (a small payload) also pass the API checks."""
-    kwargs = make_kwargs(n, form, data_bits=2e6, ref_gain_db=-30.0)
+    kwargs = make_kwargs(n, m, form, data_bits=2e6, ref_gain_db=-30.0)
     with no_unexpected_warnings():
         parallel_api_test(uav_marl.parallel_env(layout, **kwargs), num_cycles=30)
         api_test(uav_marl.env(layout, **kwargs), num_cycles=30)
@@ -110,19 +112,20 @@ def is_image(frame):
 
 # Rendering costs ~0.2 s a frame on the CI machine: a covering set in which every layout, every N and
 # both channel forms appear at least once.
-@pytest.mark.parametrize(("layout", "n", "form"), [("hybrid", 4, "multidiscrete"), ("ep", 5, "joint"),
-                                                   ("triple", 8, "multidiscrete")])
-def test_render(layout, n, form):
+@pytest.mark.parametrize(("layout", "n", "m", "form"), [("hybrid", 4, 3, "multidiscrete"), ("ep", 5, 3, "joint"),
+                                                        ("triple", 8, 3, "multidiscrete"),
+                                                        ("hybrid", 64, 16, "multidiscrete")])
+def test_render(layout, n, m, form):
     def env_fn(render_mode=None):
-        return uav_marl.env(layout, render_mode=render_mode, **make_kwargs(n, form))
+        return uav_marl.env(layout, render_mode=render_mode, **make_kwargs(n, m, form))
 
     with no_unexpected_warnings():
         render_test(env_fn, custom_tests={"rgb_array": is_image, "ansi": lambda s: isinstance(s, str) and s})
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_spaces_are_the_same_objects(layout, n, form):
-    env = uav_marl.parallel_env(layout, num_users=n, channel_action=form)
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_spaces_are_the_same_objects(layout, n, m, form):
+    env = uav_marl.parallel_env(layout, num_users=n, num_channels=m, channel_action=form)
     for agent in env.possible_agents:
         assert env.observation_space(agent) is env.observation_space(agent)
         assert env.action_space(agent) is env.action_space(agent)
@@ -130,16 +133,15 @@ def test_spaces_are_the_same_objects(layout, n, form):
     for agent in env.possible_agents:
         assert env.observation_space(agent) is env.observation_space(agent)
         assert env.action_space(agent) is env.action_space(agent)
-    aec = uav_marl.env(layout, num_users=n, channel_action=form)
+    aec = uav_marl.env(layout, num_users=n, num_channels=m, channel_action=form)
     for agent in aec.possible_agents:
         assert aec.action_space(agent) is aec.action_space(agent)
 
 
-@pytest.mark.parametrize(("layout", "n", "form"), GRID)
-def test_declared_spaces(layout, n, form):
-    env = uav_marl.parallel_env(layout, num_users=n, channel_action=form)
+@pytest.mark.parametrize(("layout", "n", "m", "form"), GRID)
+def test_declared_spaces(layout, n, m, form):
+    env = uav_marl.parallel_env(layout, num_users=n, num_channels=m, channel_action=form)
     assert env.possible_agents == list(uav_marl.LAYOUTS[layout])
-    m = env.config.num_channels
     channel_space = env.action_space("channel_agent")
     if form == "joint":
         assert isinstance(channel_space, spaces.Discrete) and channel_space.n == (m + 1) ** n
