@@ -207,3 +207,11 @@ def test_potential_shaping_adds_a_telescoping_sum_over_each_episode(env):
             assert extra[start:end + 1, copy].sum() == pytest.approx(coef)
             finished += 1
     assert finished > 0
+
+
+def test_per_user_channel_head_trains_and_needs_the_factorised_channel_action():
+    result = train(tiny(channel_head="per_user"), EASY)
+    assert result.learners["channel_agent"].actor.user_channels == (EASY.num_users, EASY.num_channels)
+    from uav_marl.config import ConfigError
+    with pytest.raises(ConfigError, match="per_user"):
+        train(tiny(channel_head="per_user"), EASY.replace(channel_action="joint"))

@@ -276,3 +276,33 @@ def test_squashed_learner_sends_tanh_of_its_sample_into_the_space():
     np.testing.assert_allclose(env_action[:, 0], np.tanh(stored[:, 0]), atol=1e-6)
     np.testing.assert_allclose(env_action[:, 1], 2.0 * (np.tanh(stored[:, 1]) + 1.0), atol=1e-6)
     assert np.all(space.low <= env_action) and np.all(env_action <= space.high)
+
+
+def test_per_user_channel_head_scores_each_pair_with_one_shared_scorer():
+    n, m = 3, 2
+    actor = Actor(n + n * m + 1, spaces.MultiDiscrete([m + 1] * n), TrainConfig(hidden_sizes=(8,)), (n, m))
+    obs = torch.rand(4, n + n * m + 1)
+    dist = actor(obs)
+    assert dist.log_p.shape == (4, n, m + 1)
+    action = dist.sample(torch.Generator().manual_seed(0))
+    expected = sum(torch.log_softmax(dist.log_p[:, k], -1).gather(-1, action[:, k:k + 1]).squeeze(-1)
+                   for k in range(n))
+    assert torch.allclose(dist.log_prob(action), expected)
+    # One scorer for every pair: the head has a single output, whatever N and M are.
+    assert actor.head.out_features == 1
+    # A pair's logit moves with its own CNR entry only through the pair features and the body;
+    # swapping two users' rows in the CNR block and remaining data swaps their pair features.
+    swapped = obs.clone()
+    swapped[:, [0, 1]] = obs[:, [1, 0]]
+    cnr = slice(n, n + n * m)
+    rows = obs[:, cnr].reshape(4, n, m)
+    swapped[:, cnr] = rows[:, [1, 0, 2]].reshape(4, n * m)
+    features = actor.body(obs)
+    assert torch.allclose(actor._pair_logits(swapped, features)[:, [1, 0, 2]], actor._pair_logits(obs, features))
+
+
+def test_per_user_channel_head_refuses_other_action_spaces():
+    with pytest.raises(ValueError, match="per_user"):
+        Actor(10, spaces.Discrete(27), TrainConfig(), (3, 2))
+    with pytest.raises(ValueError, match="per_user"):
+        Actor(10, spaces.MultiDiscrete([3, 3]), TrainConfig(), (3, 2))

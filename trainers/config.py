@@ -88,6 +88,9 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP", low=1)
     activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
     log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=-20, high=2)
+    channel_head: str = _spec("mlp", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
+                              "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
+                              choices=("mlp", "per_user"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
                                  "instead of a Gaussian clipped into the space: reaches the bounds smoothly")
     state_dependent_std: bool = _spec(False, "Gaussian log-std from a head on the actor features instead of "

@@ -41,8 +41,8 @@ from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.ppo import PPOLearner
 from uav_marl.actions import Policy
-from uav_marl.config import EnvConfig, as_dict, from_mapping
-from uav_marl.vector import CONTINUOUS_AGENT, UAVSemComVector
+from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
+from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector
 
 # Fields that may differ between a checkpoint and the run resuming it.
 RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every")
@@ -72,6 +72,8 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
     """A PPOLearner for every agent of the layout (in agent order, after seeding), except those in
     ``custom``. Used by training and to rebuild learners from a checkpoint."""
     custom = dict(custom or {})
+    if train_config.channel_head == "per_user" and env_config.channel_action != "multidiscrete":
+        raise ConfigError("channel_head: 'per_user' needs channel_action 'multidiscrete' (one choice per user)")
     probe = UAVSemComVector(1, train_config.layout, env_config)
     unknown = sorted(set(custom) - set(probe.agents))
     if unknown:
@@ -86,8 +88,11 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
         else:
             # The first N entries of the continuous action are the model scales eta_n.
             utility_dims = env_config.num_users if train_config.utility_advantage and agent == CONTINUOUS_AGENT else 0
+            per_user = train_config.channel_head == "per_user" and agent == CHANNEL_AGENT
             learners[agent] = PPOLearner(probe.observation_space(agent), probe.action_space(agent),
-                                         train_config, seed=learner_seed, utility_dims=utility_dims)
+                                         train_config, seed=learner_seed, utility_dims=utility_dims,
+                                         user_channels=(env_config.num_users, env_config.num_channels)
+                                         if per_user else None)
     return learners
 
 
@@ -450,7 +455,6 @@ def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_
 
 def configs_from_checkpoint(checkpoint: dict[str, Any]) -> tuple[TrainConfig, EnvConfig]:
     """The TrainConfig and EnvConfig stored in a checkpoint (CheckpointError if they no longer validate)."""
-    from uav_marl.config import ConfigError
     try:
         return (from_mapping(TrainConfig, checkpoint["train_config"]),
                 from_mapping(EnvConfig, checkpoint["env_config"]))

@@ -36,6 +36,7 @@ from torch import nn
 from trainers.config import TrainConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor._pair_logits)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -157,9 +158,18 @@ def mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> tuple[nn.Seque
 
 
 class Actor(nn.Module):
-    """MLP body and a head shaped by the action space; ``forward`` returns a distribution."""
+    """MLP body and a head shaped by the action space; ``forward`` returns a distribution.
 
-    def __init__(self, obs_dim: int, action_space: spaces.Space, config: TrainConfig) -> None:
+    ``user_channels = (N, M)`` (the channel agent with ``channel_head: per_user``) replaces the
+    MultiDiscrete head by one small scorer shared by every (user, channel) pair: the logit of user n
+    on channel m (0 = not scheduled) is a function of the body's features of the whole observation and
+    of that pair's own numbers (its CNR entry, its CNR relative to the user's mean, the user's
+    remaining data, the channel's data-weighted CNR over all users). The observation must start with
+    the N remaining-data entries and the N x M CNR block, as the channel agent's does.
+    """
+
+    def __init__(self, obs_dim: int, action_space: spaces.Space, config: TrainConfig,
+                 user_channels: tuple[int, int] | None = None) -> None:
         super().__init__()
         self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
         self.kind: str
@@ -189,9 +199,19 @@ class Actor(nn.Module):
             raise TypeError(f"unsupported action space {action_space!r}")
         # Small last layer: the initial policy is close to uniform / zero-mean.
         self.head = layer_init(nn.Linear(width, out), 0.01)
+        self.user_channels = user_channels
+        if user_channels is not None:
+            n, m = user_channels
+            if self.kind != "categorical" or self.sizes != [m + 1] * n or obs_dim < n + n * m:
+                raise ValueError(f"channel_head per_user needs MultiDiscrete([M+1] * N) for (N, M) = {user_channels} "
+                                 "and an observation that starts with the remaining data and the CNR block")
+            self.pair_body, pair_width = mlp(width + PAIR_FEATURES, (32,), config.activation)
+            self.head = layer_init(nn.Linear(pair_width, 1), 0.01)
 
     def forward(self, obs: torch.Tensor) -> CategoricalDist | RaggedCategoricalDist | DiagGaussianDist:
         features = self.body(obs)
+        if self.user_channels is not None:
+            return CategoricalDist(self._pair_logits(obs, features))
         out = self.head(features)
         if self.kind == "categorical":
             return CategoricalDist(out.reshape(*out.shape[:-1], len(self.sizes), self.sizes[0]))
@@ -202,6 +222,21 @@ class Actor(nn.Module):
         else:
             log_std = self.log_std
         return DiagGaussianDist(out, log_std, squash=self.squash)
+
+    def _pair_logits(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair."""
+        n, m = self.user_channels
+        remaining = obs[..., :n]
+        cnr = obs[..., n:n + n * m].reshape(*obs.shape[:-1], n, m)
+        relative = cnr - cnr.mean(-1, keepdim=True)
+        channel_load = (remaining.unsqueeze(-1) * cnr).mean(-2, keepdim=True).expand_as(cnr)
+        zeros = torch.zeros_like(cnr[..., :1])
+        pairs = torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
+                             torch.cat([zeros, channel_load], -1),
+                             remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
+                             torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
+        context = features.unsqueeze(-2).unsqueeze(-2).expand(*pairs.shape[:-1], features.shape[-1])
+        return self.head(self.pair_body(torch.cat([context, pairs], -1))).squeeze(-1)
 
 
 class Critic(nn.Module):
@@ -302,11 +337,11 @@ class PPOLearner:
     """
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Space, config: TrainConfig,
-                 seed: int = 0, utility_dims: int = 0) -> None:
+                 seed: int = 0, utility_dims: int = 0, user_channels: tuple[int, int] | None = None) -> None:
         self.config = config
         self.action_space = action_space
         self.obs_dim = int(np.prod(observation_space.shape))
-        self.actor = Actor(self.obs_dim, action_space, config)
+        self.actor = Actor(self.obs_dim, action_space, config, user_channels)
         self.critic = Critic(self.obs_dim, config)
         self.is_box = isinstance(action_space, spaces.Box)
         if utility_dims and not (self.is_box and 0 < utility_dims < int(action_space.shape[0])):
