@@ -4,13 +4,15 @@ and batched env-steps/s, and the first step of a fresh process.
     python benchmarks/env_speed.py                                   # N = 5, M = 3, B = 1, 64, 1024
     python benchmarks/env_speed.py --num-users 32 --num-channels 8 --batch-sizes 1 1024
     python benchmarks/env_speed.py --duration 2 --repeats 7 --batch-sizes 1 64 1024 4096
+    python benchmarks/env_speed.py --scaling                       # step cost against N x M at B = 64
 
 Each figure is the median over ``--repeats`` timed runs of about ``--duration`` seconds each, after a
 short warm-up; the two engines alternate within each repeat, and the speed-up is the median of the
 per-repeat ratios. Actions are drawn beforehand from the action spaces (a pool cycled through), so
 the timings are of the env only; episode ends are included (the single env is reset when its episode
 ends, the batched simulator autoresets). The first step of a fresh process (import, reset and one
-step, with the kernels loaded from numba's on-disk cache) is timed in a child process. Aims from
+step, with the kernels loaded from numba's on-disk cache) is timed in a child process. ``--scaling``
+times the batched step instead over a grid of N and M and prints the cost per env-step. Aims from
 issue 11 at N = 5: single >= 25k steps/s, batched B = 1024 >= 3M env-steps/s and >= 4x the reference.
 """
 
@@ -33,6 +35,8 @@ from uav_marl.baselines import make_random
 from uav_marl.vector import ENGINES
 
 POOL = 64  # distinct pre-drawn actions cycled through
+SCALING_USERS = (1, 4, 16, 32, 64)
+SCALING_CHANNELS = (1, 4, 16)
 
 FIRST_STEP_SCRIPT = """
 import time
@@ -106,6 +110,29 @@ def first_step_seconds(layout: str, num_users: int, num_channels: int) -> float:
     return float(done.stdout.split()[-1])
 
 
+def scaling(layout: str, num_envs: int, repeats: int, duration: float, warmup: float) -> list[dict[str, object]]:
+    """Batched step cost per env-step (microseconds) of both engines over SCALING_USERS x SCALING_CHANNELS."""
+    rows = []
+    for num_users in SCALING_USERS:
+        for num_channels in SCALING_CHANNELS:
+            config = uav_marl.EnvConfig(num_users=num_users, num_channels=num_channels)
+            row = compare_engines(lambda engine, d, c=config: time_batched(c, layout, engine, num_envs, d),
+                                  repeats, duration, warmup)
+            rows.append({"num_users": num_users, "num_channels": num_channels, "speedup": row["speedup"],
+                         **{f"{engine}_us": 1e6 / row[engine]["median"] for engine in ENGINES}})
+    return rows
+
+
+def print_scaling(rows: list[dict[str, object]], num_envs: int) -> None:
+    print(f"  batched step cost at B = {num_envs}, microseconds per env-step (median):")
+    header = ("N", 4), ("M", 4), ("N x M", 6), ("kernel", 9), ("reference", 10), ("speed-up", 9), ("kernel / (N M)", 15)
+    print("  " + " ".join(f"{name:>{width}s}" for name, width in header))
+    for row in rows:
+        size = row["num_users"] * row["num_channels"]
+        print(f"  {row['num_users']:4d} {row['num_channels']:4d} {size:6d} {row['kernel_us']:9.2f} "
+              f"{row['reference_us']:10.2f} {row['speedup']:8.2f}x {row['kernel_us'] / size:15.4f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=1.0, help="seconds per timed repeat (default 1)")
@@ -116,10 +143,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layout", choices=sorted(uav_marl.LAYOUTS), default="hybrid")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024], metavar="B")
     parser.add_argument("--no-first-step", action="store_true", help="skip timing a fresh process's first step")
+    parser.add_argument("--scaling", action="store_true", help="only the step cost over a grid of N and M")
+    parser.add_argument("--scaling-batch", type=int, default=64, metavar="B", help="B of --scaling (default 64)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.duration <= 0 or args.warmup < 0 or any(b < 1 for b in args.batch_sizes):
         parser.error("--repeats and --batch-sizes must be >= 1, --duration > 0, --warmup >= 0")
+    if args.scaling:
+        rows = scaling(args.layout, args.scaling_batch, args.repeats, args.duration, args.warmup)
+        if args.json:
+            print(json.dumps({"layout": args.layout, "num_envs": args.scaling_batch, "scaling": rows}, indent=2))
+        else:
+            print_scaling(rows, args.scaling_batch)
+        return 0
     config = uav_marl.EnvConfig(num_users=args.num_users, num_channels=args.num_channels)
 
     results: dict[str, object] = {

@@ -27,3 +27,8 @@ def test_env_speed_benchmark_runs(capsys):
                         "--num-users", "3", "--num-channels", "2"]) == 0
     out = capsys.readouterr().out
     assert "single ParallelEnv" in out and "N = 3, M = 2" in out and "first step of a fresh process" in out
+    assert module.main(["--scaling", "--scaling-batch", "2", "--duration", "0.02", "--repeats", "1", "--warmup", "0",
+                        "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["scaling"]
+    assert len(rows) == len(module.SCALING_USERS) * len(module.SCALING_CHANNELS)
+    assert all(row["kernel_us"] > 0 and row["reference_us"] > 0 for row in rows)
