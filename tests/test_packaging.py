@@ -1,4 +1,5 @@
-"""The wheel ships every config file the code reads (the full install check is .ci/installed)."""
+"""The wheel ships every config file the code reads (the full install check is .ci/installed); the
+modules import each other without cycles, and uav_marl never imports trainers."""
 
 from __future__ import annotations
 
@@ -29,3 +30,51 @@ def test_experiment_specs_find_their_packaged_train_configs():
         assert (CONFIG_DIR / spec.env_config).is_file(), name
         for method in set(spec.methods) & set(RL_METHODS):
             assert (CONFIG_DIR / spec.train_config.format(method=method)).is_file(), (name, method)
+
+
+def _module_imports() -> dict[str, set[str]]:
+    """Project module -> the project modules it imports, at module level or inside functions."""
+    import ast
+
+    modules = {}
+    for package in ("uav_marl", "trainers"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets |= {alias.name for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets |= {node.module} | {f"{node.module}.{alias.name}" for alias in node.names}
+        graph[name] = {target for target in targets if target in modules and target != name}
+    return graph
+
+
+def test_uav_marl_never_imports_trainers():
+    offenders = {name: sorted(t for t in targets if t.startswith("trainers"))
+                 for name, targets in _module_imports().items() if name.startswith("uav_marl")}
+    offenders = {name: targets for name, targets in offenders.items() if targets}
+    assert not offenders, f"uav_marl modules importing trainers: {offenders}"
+
+
+def test_no_import_cycles():
+    graph = _module_imports()
+    # A package's __init__ importing its own submodules is how a package exposes them, not a cycle.
+    edges = {name: {t for t in targets if not name or not t.startswith(name + ".")} for name, targets in graph.items()}
+    state: dict[str, int] = {}
+
+    def visit(name: str, path: list[str]) -> None:
+        state[name] = 1
+        for target in sorted(edges[name]):
+            if state.get(target) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(target):], target]))
+            if target not in state:
+                visit(target, [*path, target])
+        state[name] = 2
+
+    for name in sorted(edges):
+        if name not in state:
+            visit(name, [name])

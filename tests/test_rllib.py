@@ -18,8 +18,9 @@ ray = pytest.importorskip("ray")
 pytest.importorskip("ray.rllib")
 torch = pytest.importorskip("torch")
 
+from trainers.cli import main as uav_marl_main  # noqa: E402
 from trainers.config import build_configs  # noqa: E402
-from trainers.rllib import algorithm, checkpoints, cli, env_wrapper, metrics, ray_setup, training  # noqa: E402
+from trainers.rllib import algorithm, checkpoints, env_wrapper, metrics, ray_setup, training  # noqa: E402
 from uav_marl.evaluation import run_episodes, summarise  # noqa: E402
 from uav_marl.vector import LAYOUTS, UAVSemComVector  # noqa: E402
 
@@ -135,8 +136,8 @@ def test_train_two_iterations_and_checkpoint_round_trip(ray_local, tmp_path, lay
 def test_cli_main_trains_ep_on_the_running_instance(ray_local, tmp_path, capsys):
     out = tmp_path / "run"
     sets = [f"--set=train.{k}={v}" for k, v in TINY_TRAIN.items() if k != "steps"]
-    code = cli.main(["--agents", "2", "--power", "equal", "--steps", "100", "--set", "max_time_s=20",
-                       *sets, "--out", str(out), "--quiet"])
+    code = uav_marl_main(["train", "--backend", "rllib", "--agents", "2", "--power", "equal", "--steps", "100",
+                          "--set", "max_time_s=20", *sets, "--out", str(out), "--quiet"])
     assert code == 0 and ray.is_initialized()  # main leaves a Ray instance it did not start running
     assert checkpoints.read_checkpoint_meta(out)["layout"] == "ep"
     assert "trained ep (rllib)" in capsys.readouterr().out
@@ -145,9 +146,10 @@ def test_cli_main_trains_ep_on_the_running_instance(ray_local, tmp_path, capsys)
 def test_cli_resume_continues_the_run(ray_local, tmp_path):
     sets = [f"--set=train.{k}={v}" for k, v in TINY_TRAIN.items() if k != "steps"]
     out = str(tmp_path / "run")
-    assert cli.main(["--agents", "2", "--steps", "100", "--set", "max_time_s=20", *sets, "--out", out,
-                       "--quiet"]) == 0
-    assert cli.main(["--out", out, "--resume", "--steps", "200", "--quiet"]) == 0
+    rllib_train = ["train", "--backend", "rllib"]
+    assert uav_marl_main([*rllib_train, "--agents", "2", "--steps", "100", "--set", "max_time_s=20", *sets,
+                          "--out", out, "--quiet"]) == 0
+    assert uav_marl_main([*rllib_train, "--out", out, "--resume", "--steps", "200", "--quiet"]) == 0
     lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [(m["iteration"], m["env_steps"]) for m in lines] == [(1, 100), (2, 200)]
 

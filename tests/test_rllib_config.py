@@ -7,8 +7,10 @@ import sys
 
 import pytest
 
+from trainers.cli import configs_from_args, train_parser
+from trainers.cli import main as uav_marl_main
 from trainers.config import layout_from_flags
-from trainers.rllib import algorithm, checkpoints, cli, ray_setup
+from trainers.rllib import algorithm, checkpoints, ray_setup
 from uav_marl.config import ConfigError
 
 
@@ -27,27 +29,36 @@ def test_conflicting_layout_flags(agents, power, layout):
         layout_from_flags(agents, power, layout)
 
 
+def rllib_configs(*flags: str):
+    """(TrainConfig, EnvConfig) as ``uav-marl train --backend rllib FLAGS`` builds them."""
+    parser = train_parser()
+    return configs_from_args(parser.parse_args(["--backend", "rllib", *flags]), parser)
+
+
 def test_configs_from_args_like_the_native_cli(tmp_path):
     train_yaml = tmp_path / "train.yaml"
     train_yaml.write_text("learning_rate: 0.001\nenv:\n  num_users: 4\n")
     env_yaml = tmp_path / "env.yaml"
     env_yaml.write_text("num_channels: 2\n")
-    train, env = cli.configs_from_args(str(train_yaml), ["max_time_s=30", "train.num_envs=8", "env.rician_k=3"],
-                                         env_config_path=str(env_yaml), layout="triple", seed=4, steps=999)
+    train, env = rllib_configs("--config", str(train_yaml), "--set", "max_time_s=30", "--set", "train.num_envs=8",
+                               "--set", "env.rician_k=3", "--env-config", str(env_yaml), "--layout", "triple",
+                               "--seed", "4", "--steps", "999")
     assert (train.layout, train.seed, train.steps, train.episodes) == ("triple", 4, 999, None)
     assert (train.learning_rate, train.num_envs) == (0.001, 8)
     assert (env.num_users, env.num_channels, env.max_time_s, env.rician_k) == (4, 2, 30.0, 3.0)
-    # A file of EnvConfig fields only is read as the env part.
-    _, env_only = cli.configs_from_args(str(env_yaml), [])
-    assert env_only.num_channels == 2
+    # A file of EnvConfig fields only is read as the env part (by both backends: one front end).
+    for backend in ("native", "rllib"):
+        parser = train_parser()
+        _, env_only = configs_from_args(parser.parse_args(["--backend", backend, "--config", str(env_yaml)]), parser)
+        assert env_only.num_channels == 2
     with pytest.raises(ConfigError):
-        cli.configs_from_args(None, ["train.no_such_field=1"])
+        rllib_configs("--set", "train.no_such_field=1")
     with pytest.raises(ConfigError):
-        cli.configs_from_args(None, ["no_such_field=1"])
+        rllib_configs("--set", "no_such_field=1")
 
 
 def test_budget_and_envs_per_runner():
-    train, env = cli.configs_from_args(None, [], episodes=10)
+    train, env = rllib_configs("--episodes", "10")
     assert algorithm.budget_env_steps(train, env) == 10 * env.max_steps
     assert algorithm.envs_per_runner(train, 0) == train.num_envs
     assert algorithm.envs_per_runner(train, 3) == train.num_envs // 3
@@ -55,12 +66,30 @@ def test_budget_and_envs_per_runner():
 
 @pytest.mark.parametrize("override", ["train.clip_vloss=true", "train.target_kl=0.02", "train.norm_adv=false",
                                       "train.utility_advantage=true", "train.potential_shaping=10"])
-def test_unsupported_options_are_config_errors(override, capsys):
-    train, _ = cli.configs_from_args(None, [override])
+def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
+    train, _ = rllib_configs("--set", override)
     with pytest.raises(ConfigError, match="rllib backend"):
         algorithm.check_supported(train)
-    assert cli.main(["--set", override, "--steps", "10"]) == 2
+    assert uav_marl_main(["train", "--backend", "rllib", "--set", override, "--steps", "10",
+                          "--out", str(tmp_path / "run")]) == 2
     assert "not available in the rllib backend" in capsys.readouterr().err
+
+
+def test_one_set_of_resume_rules_for_both_backends(tmp_path, capsys):
+    for backend in ("native", "rllib"):
+        with pytest.raises(SystemExit):
+            uav_marl_main(["train", "--backend", backend, "--resume", "--out", str(tmp_path / "typo")])
+        assert "--resume: no " in capsys.readouterr().err
+        with pytest.raises(SystemExit):
+            uav_marl_main(["train", "--backend", backend, "--resume", "--out", str(tmp_path), "--seed", "3"])
+        assert "--resume continues the run with its own configuration; drop --seed" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag", [["--tune"], ["--num-env-runners", "2"], ["--address", "auto"]])
+def test_rllib_flags_are_refused_by_the_native_backend(flag, capsys):
+    with pytest.raises(SystemExit):
+        uav_marl_main(["train", *flag, "--steps", "10"])
+    assert f"{flag[0]}: only with --backend rllib" in capsys.readouterr().err
 
 
 def test_loopback_detection():

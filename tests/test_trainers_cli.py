@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from uav_marl.cli import main as uav_main
+from trainers.cli import main as uav_main
 from uav_marl.configs import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,7 +23,7 @@ TINY = ["--env-config", str(CONFIG_DIR / "easy.yaml"), "--set", "train.num_envs=
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "uav_marl.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "trainers.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
@@ -65,7 +65,7 @@ def test_two_update_smoke_training(tmp_path, flags, agents):
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     common = [*TINY, "--set", "train.anneal_lr=false", "--set", "train.checkpoint_every=1", "--seed", "5"]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "uav_marl.cli", "train", *common, "--steps", "10000000",
+    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "train", *common, "--steps", "10000000",
                              "--out", str(killed)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 90

@@ -13,9 +13,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import uav_marl
+from trainers.cli import main as cli_main
 from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT, ConfigError, EnvConfig, UAVSemComVector
 from uav_marl.baselines import make_random
-from uav_marl.cli import main as cli_main
 from uav_marl.configs import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -381,7 +381,7 @@ def test_random_steps_stay_finite(layout, num_envs, overrides):
 def uav_marl_command():
     """The installed ``uav-marl`` console script beside this interpreter (``-m`` if not installed)."""
     script = Path(sys.executable).parent / "uav-marl"
-    return [str(script)] if script.exists() else [sys.executable, "-m", "uav_marl.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "trainers.cli"]
 
 
 def test_cli_baseline_greedy_subprocess():
@@ -398,7 +398,7 @@ def test_cli_baseline_greedy_subprocess():
 def test_cli_help_version_and_unknown_command(capsys):
     from importlib.metadata import version
 
-    from uav_marl.cli import COMMANDS
+    from trainers.cli import COMMANDS
 
     assert cli_main(["--help"]) == 0
     captured = capsys.readouterr()

@@ -9,7 +9,8 @@ A run directory holds ``checkpoint.pt`` (the latest), ``config.yaml``, ``metrics
 
 numpy arrays are stored as tensors (tagged), because the safe unpickler only rebuilds tensors and
 plain Python containers. Any failure to read or fit a checkpoint is a :class:`CheckpointError` with a
-one-line message.
+one-line message. torch is imported where a checkpoint is written or read, so that the command line
+can name the run directory's files and errors on an install without torch.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 FORMAT = "uav-marl-native"
 VERSION = 1
@@ -36,6 +36,8 @@ class CheckpointError(RuntimeError):
 def to_storable(obj: Any) -> Any:
     """Replace numpy arrays and scalars (recursively) by tensors and Python numbers."""
     if isinstance(obj, np.ndarray):
+        import torch
+
         return {_NDARRAY: torch.from_numpy(np.ascontiguousarray(obj).copy())}
     if isinstance(obj, np.generic):
         return obj.item()
@@ -60,6 +62,8 @@ def from_storable(obj: Any) -> Any:
 def atomic_save(payload: dict[str, Any], path: Path) -> None:
     """torch.save into a temporary file in the same directory, fsync, then os.replace: a reader (or
     a run killed mid-write) sees either the old checkpoint or the new one, never half of one."""
+    import torch
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
@@ -103,6 +107,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not zipfile.is_zipfile(file):
         raise CheckpointError(f"cannot read checkpoint {file}: not a checkpoint file (torch checkpoints are zip "
                               f"archives; this one is corrupt or another kind of file)")
+    import torch
+
     try:
         payload = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)

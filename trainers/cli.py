@@ -1,15 +1,21 @@
-"""``uav-marl train``, ``uav-marl evaluate`` and the dispatch of ``uav-marl experiment``.
+"""The ``uav-marl`` command line: one front end for every command and both training backends.
 
-:func:`main` receives the full argv with the command name first (``uav_marl.cli`` hands it over).
+``baseline`` runs :mod:`uav_marl.cli`; ``train`` (native or ``--backend rllib``) and ``evaluate``
+live here; ``experiment`` is :mod:`trainers.experiments.cli`. Importing this module needs neither
+torch nor Ray (``uav-marl baseline`` works on a core-only install); ``train`` and ``evaluate``
+import torch when they run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import difflib
+import importlib.util
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -17,128 +23,182 @@ import numpy as np
 
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
 from trainers.config import TrainConfig, apply_set_options, build_configs, layout_from_flags, load_train_yaml
-from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint
-from uav_marl.config import ConfigError, EnvConfig, as_dict, load_yaml
+from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint, read_checkpoint_meta
+from uav_marl import __version__
+from uav_marl.cli import baseline_main
+from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml
 from uav_marl.evaluation import format_references, format_summary, paired_references, run_episodes, summarise
-
+from uav_marl.vector import LAYOUTS
 
 # ---------------------------------------------------------------------------------------------
 # train
 # ---------------------------------------------------------------------------------------------
+BACKENDS = ("native", "rllib")
+RLLIB_FLAGS = (("num_env_runners", "--num-env-runners"), ("envs_per_env_runner", "--envs-per-env-runner"),
+               ("address", "--address"), ("no_ship_package", "--no-ship-package"), ("tune", "--tune"))
+# What a resumed run takes from its checkpoint, so these flags cannot change it.
+CONFIG_FLAGS = (("agents", "--agents"), ("power", "--power"), ("layout", "--layout"), ("config", "--config"),
+                ("env_config", "--env-config"), ("seed", "--seed"), ("num_envs", "--num-envs"))
+
+
 def train_parser() -> argparse.ArgumentParser:
+    """The flags of ``uav-marl train``, for both backends (the RLlib-only ones in their own group)."""
     p = argparse.ArgumentParser(
         prog="uav-marl train",
-        description="Train one PPO learner per agent in a shared rollout loop (Sec. IV of the paper). "
-                    "Hyperparameters: TrainConfig (uav_marl/configs/train/*.yaml); the system: EnvConfig.")
+        description="Train one PPO learner per agent in a shared rollout loop (Sec. IV of the paper), natively "
+                    "or with Ray RLlib (--backend rllib). Hyperparameters: TrainConfig "
+                    "(uav_marl/configs/train/*.yaml); the system: EnvConfig.")
+    p.add_argument("--backend", choices=BACKENDS, default="native",
+                   help="'native': the rollout loop of trainers/loop.py; 'rllib': RLlib's PPO (the rllib extra)")
     p.add_argument("--agents", type=int, choices=(2, 3), default=None,
                    help="2: Hybrid Action (channel + continuous agent, default); 3: Triple PPO (adds power_agent)")
     p.add_argument("--power", choices=("learned", "equal"), default=None,
                    help="'equal': the Equal Power benchmark (every user at P_max; layout 'ep')")
-    p.add_argument("--layout", choices=("hybrid", "ep", "triple"), default=None,
+    p.add_argument("--layout", choices=tuple(LAYOUTS), default=None,
                    help="the layout directly (instead of --agents/--power)")
-    p.add_argument("--config", help="train YAML: TrainConfig keys and an optional 'env' mapping or file")
+    p.add_argument("--config", help="train YAML: TrainConfig keys and an optional 'env' mapping or file (a file of "
+                                    "EnvConfig fields only is read as the env part)")
     p.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. uav_marl/configs/easy.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one EnvConfig field, or a TrainConfig field as train.KEY=VALUE (repeatable)")
-    p.add_argument("--seed", type=int, default=None, help="one seed for torch, numpy and the env (default 0)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="one seed for torch, numpy and the env (RLlib: its modules and env runners) (default 0)")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--episodes", type=int, default=None, help="budget in finished episodes")
     budget.add_argument("--steps", type=int, default=None, help="budget in env steps (slots summed over copies)")
-    p.add_argument("--num-envs", type=int, default=None, help="B, copies stepped together")
-    p.add_argument("--out", help="run directory (default runs/<layout>_s<seed>_<time>)")
+    p.add_argument("--num-envs", type=int, default=None,
+                   help="B, copies stepped together (RLlib: split over the env runners)")
+    p.add_argument("--out", help="run directory (default runs/<layout>_s<seed>_<time>; RLlib: "
+                                 "runs/rllib-<layout>-s<seed>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (its own config is used)")
-    p.add_argument("--backend", choices=("native", "rllib"), default="native",
-                   help="'rllib' hands the remaining arguments to trainers.rllib")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (RLlib: no per-iteration lines)")
+    rllib = p.add_argument_group("RLlib backend (only with --backend rllib)")
+    rllib.add_argument("--num-env-runners", type=int, default=None,
+                       help="remote sampling actors (default 0: sample in the driver process)")
+    rllib.add_argument("--envs-per-env-runner", type=int, default=None,
+                       help="env copies stepped by each env runner (default: num_envs split over the runners)")
+    rllib.add_argument("--address", default=None,
+                       help="join a running Ray cluster ('auto', 'HOST:6379'); default: RAY_ADDRESS if set, else "
+                            "a private local Ray on 127.0.0.1")
+    rllib.add_argument("--no-ship-package", action="store_true",
+                       help="with --address: do not ship uav_marl/trainers through runtime_env (workers have them)")
+    rllib.add_argument("--tune", action="store_true", help="run through ray.tune.Tuner instead of a plain loop")
     return p
 
 
-def _layout_from_flags(args: argparse.Namespace, parser: argparse.ArgumentParser) -> str | None:
-    try:
-        return layout_from_flags(args.agents, args.power, args.layout)
-    except ConfigError as err:
-        parser.error(str(err))
+def _given(args: argparse.Namespace, flags: tuple[tuple[str, str], ...]) -> list[str]:
+    return [flag for name, flag in flags if getattr(args, name) not in (None, False)]
+
+
+def _config_file_values(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(TrainConfig values, EnvConfig values) of a ``--config`` file."""
+    values = load_yaml(path)
+    if values and set(values) <= {f.name for f in dataclasses.fields(EnvConfig)}:
+        return {}, values
+    return load_train_yaml(path)
 
 
 def configs_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig]:
-    """Defaults < --config file < --env-config file < --set < explicit flags."""
-    train_values, env_values = load_train_yaml(args.config) if args.config else ({}, {})
+    """Defaults < --config file < --env-config file < --set < explicit flags (both backends)."""
+    train_values, env_values = _config_file_values(args.config) if args.config else ({}, {})
     if args.env_config:
         env_values.update(load_yaml(args.env_config))
     apply_set_options(args.set, train_values, env_values)
-    layout = _layout_from_flags(args, parser)
+    try:
+        layout = layout_from_flags(args.agents, args.power, args.layout)
+    except ConfigError as err:
+        parser.error(str(err))
     if layout is not None:
         train_values["layout"] = layout
     if args.seed is not None:
         train_values["seed"] = args.seed
-    if args.episodes is not None:
-        train_values.update(episodes=args.episodes, steps=None)
-    if args.steps is not None:
-        train_values.update(steps=args.steps, episodes=None)
     if args.num_envs is not None:
         train_values["num_envs"] = args.num_envs
-    return build_configs(train_values, env_values)
+    train_config, env_config = build_configs(train_values, env_values)
+    return _with_budget(args, train_config), env_config
 
 
-def _explicit_config_flags(args: argparse.Namespace) -> list[str]:
-    flags = []
-    for name, flag in (("agents", "--agents"), ("power", "--power"), ("layout", "--layout"), ("config", "--config"),
-                       ("env_config", "--env-config"), ("seed", "--seed"), ("num_envs", "--num-envs")):
-        if getattr(args, name) is not None:
-            flags.append(flag)
-    if args.set:
-        flags.append("--set")
-    return flags
+def _with_budget(args: argparse.Namespace, train_config: TrainConfig) -> TrainConfig:
+    if args.episodes is not None:
+        return train_config.replace(episodes=args.episodes, steps=None)
+    if args.steps is not None:
+        return train_config.replace(steps=args.steps, episodes=None)
+    return train_config
+
+
+def _holds_run(out: Path, backend: str) -> bool:
+    """Whether ``out`` already holds a checkpoint of this backend."""
+    return is_checkpoint(out) if backend == "rllib" else (out / CHECKPOINT_NAME).exists()
+
+
+def resumed_configs(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig]:
+    """The configuration of the run to resume, with the budget flags applied (the resume rules of
+    both backends: --out must hold a checkpoint, and only --episodes / --steps may change)."""
+    out = Path(args.out) if args.out else None
+    if out is None:
+        parser.error("--resume needs --out RUN_DIR (the run to continue)")
+    explicit = _given(args, CONFIG_FLAGS) + (["--set"] if args.set else [])
+    if explicit:
+        parser.error(f"--resume continues the run with its own configuration; drop {', '.join(explicit)} "
+                     f"(only --episodes/--steps may extend the budget)")
+    # A mistyped RUN_DIR must not quietly start a fresh full-budget run.
+    if not _holds_run(out, args.backend):
+        what = "RLlib checkpoint" if args.backend == "rllib" else CHECKPOINT_NAME
+        parser.error(f"--resume: no {what} in {out}; check the path, or drop --resume to start anew")
+    if args.backend == "rllib":
+        meta = read_checkpoint_meta(out)
+        train_config, env_config = from_mapping(TrainConfig, meta["train_config"]), from_mapping(EnvConfig,
+                                                                                                 meta["env_config"])
+    else:
+        from trainers.loop import configs_from_checkpoint
+
+        checkpoint = load_checkpoint(out)
+        train_config, env_config = configs_from_checkpoint(checkpoint)
+        print(f"resuming {out} from update {int(checkpoint['loop']['update'])} "
+              f"({int(checkpoint['loop']['episodes'])} episodes)", file=sys.stderr)
+    return _with_budget(args, train_config), env_config
 
 
 def train_main(argv: Sequence[str]) -> int:
-    argv = list(argv)
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--backend", choices=("native", "rllib"), default="native")
-    known, remaining = pre.parse_known_args(argv)
-    if known.backend == "rllib":
-        from trainers.rllib.cli import main as rllib_main
-
-        return int(rllib_main(remaining) or 0)
-
     parser = train_parser()
-    args = parser.parse_args(argv)
-    for name in ("episodes", "steps", "num_envs"):
+    args = parser.parse_args(list(argv))
+    for name in ("episodes", "steps", "num_envs", "envs_per_env_runner"):
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')}: {value} is out of range; allowed [1, inf)")
-    from trainers import loop
-
-    out = Path(args.out) if args.out else None
+    if args.num_env_runners is not None and args.num_env_runners < 0:
+        parser.error(f"--num-env-runners: {args.num_env_runners} is out of range; allowed [0, inf)")
+    if args.backend == "native" and _given(args, RLLIB_FLAGS):
+        parser.error(f"{', '.join(_given(args, RLLIB_FLAGS))}: only with --backend rllib")
     if args.resume:
-        if out is None:
-            parser.error("--resume needs --out RUN_DIR (the run to continue)")
-        # A mistyped RUN_DIR must not quietly start a fresh full-budget run.
-        if not (out / CHECKPOINT_NAME).exists():
-            parser.error(f"--resume: no {CHECKPOINT_NAME} in {out}; check the path, or drop --resume to start anew")
-        checkpoint = load_checkpoint(out)
-        explicit = _explicit_config_flags(args)
-        if explicit:
-            parser.error(f"--resume continues the run with its own configuration; drop {', '.join(explicit)} "
-                         f"(only --episodes/--steps may extend the budget)")
-        train_config, env_config = loop.configs_from_checkpoint(checkpoint)
-        if args.episodes is not None:
-            train_config = train_config.replace(episodes=args.episodes, steps=None)
-        if args.steps is not None:
-            train_config = train_config.replace(steps=args.steps, episodes=None)
-        print(f"resuming {out} from update {int(checkpoint['loop']['update'])} "
-              f"({int(checkpoint['loop']['episodes'])} episodes)", file=sys.stderr)
+        train_config, env_config = resumed_configs(args, parser)
+        out = Path(args.out)
     else:
         train_config, env_config = configs_from_args(args, parser)
-        if out is None:
-            out = Path("runs") / f"{train_config.layout}_s{train_config.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
-        elif (out / CHECKPOINT_NAME).exists():
+        out = Path(args.out) if args.out else default_run_dir(args.backend, train_config)
+        if _holds_run(out, args.backend):
             parser.error(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if args.backend == "rllib":
+        from trainers.rllib.launch import launch
+
+        return launch(args, train_config, env_config, out)
+    return train_native(train_config, env_config, out, resume=args.resume, progress=not args.quiet)
+
+
+def default_run_dir(backend: str, train_config: TrainConfig) -> Path:
+    if backend == "rllib":
+        return Path("runs") / f"rllib-{train_config.layout}-s{train_config.seed}"
+    return Path("runs") / f"{train_config.layout}_s{train_config.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *, resume: bool,
+                 progress: bool) -> int:
+    """Train with the native loop and print what it did."""
+    from trainers import loop
 
     start = time.perf_counter()
-    result = loop.train(train_config, env_config, out_dir=out, resume=args.resume,
-                        progress=not args.quiet)
+    result = loop.train(train_config, env_config, out_dir=out, resume=resume, progress=progress)
     wall = time.perf_counter() - start
     times = result.history["mission_time_s"][-100:]
     success = result.history["success"][-100:]
@@ -148,6 +208,7 @@ def train_main(argv: Sequence[str]) -> int:
           f"{result.global_step} env steps in {wall:.1f} s ({result.global_step / max(wall, 1e-9):.0f} steps/s); "
           f"{recent}\nrun directory: {out}  (uav-marl evaluate {out})")
     return 0
+
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,10 +234,11 @@ def evaluate_parser() -> argparse.ArgumentParser:
 
 def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConfig, str, str]:
     """(policy, env config, layout, kind) for a native run/checkpoint or, failing that, an RLlib one."""
+    from trainers.loop import load_learners, make_policy
+
     target = Path(path)
     native_error: CheckpointError | None = None
     if find_checkpoint(target) is not None:
-        from trainers.loop import load_learners, make_policy
         try:
             learners, train_config, env_config = load_learners(target)
             return make_policy(learners, deterministic, seed), env_config, train_config.layout, "native"
@@ -251,27 +313,64 @@ def evaluate_main(argv: Sequence[str]) -> int:
 # ---------------------------------------------------------------------------------------------
 # dispatch
 # ---------------------------------------------------------------------------------------------
-def main(argv: Sequence[str]) -> int:
-    """Entry point for ``uav-marl {train,evaluate,experiment} ...`` (``argv[0]`` is the command)."""
-    argv = list(argv)
-    if not argv:
-        print("usage: uav-marl {train,evaluate,experiment} ...", file=sys.stderr)
-        return 2
-    command, rest = argv[0], argv[1:]
-    try:
-        if command == "train":
-            return train_main(rest)
-        if command == "evaluate":
-            return evaluate_main(rest)
-        if command == "experiment":
-            from trainers.experiments.cli import main as experiment_main
+COMMANDS = {
+    "baseline": "run a non-learning policy (greedy, hover, planner, random) and report mission time",
+    "train": "train independent PPO learners, natively or with --backend rllib (needs torch)",
+    "evaluate": "evaluate a trained run or checkpoint against greedy and the planner",
+    "experiment": "regenerate a figure of the paper (users, datasize, lambda, training, all, report)",
+}
 
-            return int(experiment_main(rest) or 0)
+
+def usage() -> str:
+    rows = "\n".join(f"  {name:<11} {text}" for name, text in COMMANDS.items())
+    return (f"usage: uav-marl [-h] [--version] {{{','.join(COMMANDS)}}} ...\n\n"
+            f"UAV-assisted semantic communication with hybrid-action multi-agent RL.\n\ncommands:\n{rows}\n\n"
+            "uav-marl COMMAND --help describes a command's options.")
+
+
+def _experiment_main(argv: Sequence[str]) -> int:
+    from trainers.experiments.cli import main as experiment_main
+
+    return int(experiment_main(argv) or 0)
+
+
+def _with_torch(command: str, handler: Callable[[Sequence[str]], int], argv: Sequence[str]) -> int:
+    """``handler(argv)``, with a one-line answer where torch is missing or a checkpoint is bad."""
+    if importlib.util.find_spec("torch") is None:
+        print(f"uav-marl {command} needs the training extra (torch): pip install 'uav-marl[train]'", file=sys.stderr)
+        return 2
+    try:
+        return handler(argv)
     except CheckpointError as err:
         print(f"checkpoint error: {err}", file=sys.stderr)
         return 2
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ``uav-marl`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0
+    if argv and argv[0] in ("-V", "--version"):
+        print(f"uav-marl {__version__}")
+        return 0
+    if not argv or argv[0] not in COMMANDS:
+        unknown = f"uav-marl: unknown command {argv[0]!r}" if argv else "uav-marl: a command is required"
+        close = difflib.get_close_matches(argv[0], COMMANDS, n=1) if argv else []
+        print(unknown + (f" (did you mean {close[0]}?)" if close else "") + "\n\n" + usage(), file=sys.stderr)
+        return 2
+    command, rest = argv[0], argv[1:]
+    try:
+        if command == "baseline":
+            return baseline_main(rest)
+        if command == "experiment":
+            return _experiment_main(rest)
+        return _with_torch(command, train_main if command == "train" else evaluate_main, rest)
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
-    print(f"uav-marl: unknown trainer command {command!r}", file=sys.stderr)
-    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

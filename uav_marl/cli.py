@@ -1,17 +1,14 @@
-"""``uav-marl`` command line: ``baseline`` lives here; ``train``, ``evaluate`` and ``experiment``
-need torch and are delegated to the ``trainers`` package, imported only when asked for."""
+"""``uav-marl baseline``: run a non-learning policy and report its mission time. The ``uav-marl``
+front end (every command) is :mod:`trainers.cli`; nothing in ``uav_marl`` imports ``trainers``."""
 
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
-import sys
 from collections.abc import Sequence
 
-from uav_marl import __version__
 from uav_marl.baselines import BASELINES
-from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml, parse_set_option
+from uav_marl.config import EnvConfig, from_mapping, load_yaml, parse_set_option
 from uav_marl.evaluation import format_summary, run_episodes, summarise
 from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, Planner, PlannerConfig, episode_lower_bounds_for
 from uav_marl.vector import LAYOUTS
@@ -62,50 +59,3 @@ def baseline_main(argv: Sequence[str]) -> int:
         ratio = summary["mission_time_s"]["mean"] / summary["lower_bound_s"]
         print(f"lower bound on these episodes: {summary['lower_bound_s']:.2f} s ({args.name} / bound = {ratio:.3f})")
     return 0
-
-
-COMMANDS = {
-    "baseline": "run a non-learning policy (greedy, hover, planner, random) and report mission time",
-    "train": "train independent PPO learners, natively or with --backend rllib (needs torch)",
-    "evaluate": "evaluate a trained run or checkpoint against greedy and the planner",
-    "experiment": "regenerate a figure of the paper (users, datasize, lambda, training, all, report)",
-}
-
-
-def usage() -> str:
-    rows = "\n".join(f"  {name:<11} {text}" for name, text in COMMANDS.items())
-    return (f"usage: uav-marl [-h] [--version] {{{','.join(COMMANDS)}}} ...\n\n"
-            f"UAV-assisted semantic communication with hybrid-action multi-agent RL.\n\ncommands:\n{rows}\n\n"
-            "uav-marl COMMAND --help describes a command's options.")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("-h", "--help"):
-        print(usage())
-        return 0
-    if argv and argv[0] in ("-V", "--version"):
-        print(f"uav-marl {__version__}")
-        return 0
-    if not argv or argv[0] not in COMMANDS:
-        unknown = f"uav-marl: unknown command {argv[0]!r}" if argv else "uav-marl: a command is required"
-        close = difflib.get_close_matches(argv[0], COMMANDS, n=1) if argv else []
-        print(unknown + (f" (did you mean {close[0]}?)" if close else "") + "\n\n" + usage(), file=sys.stderr)
-        return 2
-    try:
-        if argv[0] == "baseline":
-            return baseline_main(argv[1:])
-        try:
-            from trainers import cli as trainer_cli
-        except ImportError as err:
-            print(f"uav-marl {argv[0]} needs the training extra (torch): pip install 'uav-marl[train]' ({err})",
-                  file=sys.stderr)
-            return 2
-        return trainer_cli.main(argv)
-    except ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

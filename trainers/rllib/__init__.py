@@ -1,12 +1,10 @@
 """Ray RLlib backend: PPO on RLlib's new API stack, one policy (RLModule) per agent.
 
-``uav-marl train --backend rllib ...`` calls :func:`trainers.rllib.cli.main` with the remaining
-arguments. Everything the native trainer is configured with applies
-here too: the same ``--config`` YAML (a train file of :class:`~trainers.config.TrainConfig` keys
-with an optional ``env`` entry; a file of :class:`~uav_marl.config.EnvConfig` fields only is also
-read), ``--env-config`` and ``--set`` overrides (``KEY=VALUE`` for EnvConfig, ``train.KEY=VALUE``
-for TrainConfig), as in :mod:`trainers.cli`. The PPO hyperparameters are mapped onto RLlib's (see
-:func:`~trainers.rllib.algorithm.build_algo_config`); what RLlib cannot express is listed in ``docs/interop.md``.
+``uav-marl train --backend rllib ...`` is the native trainer's command line (:mod:`trainers.cli`:
+the same flags, ``--config`` / ``--env-config`` / ``--set`` precedence and resume rules) plus a few
+RLlib-only flags; :func:`trainers.rllib.launch.launch` starts the run. The PPO hyperparameters are
+mapped onto RLlib's (see :func:`~trainers.rllib.algorithm.build_algo_config`); what RLlib cannot
+express is listed in ``docs/interop.md``.
 
 The env reaches RLlib through its PettingZoo wrapper, ``ParallelPettingZooEnv``, registered under
 :data:`~trainers.rllib.env_wrapper.ENV_ID`. Two traps of that wrapper are handled by our subclass of
@@ -29,5 +27,6 @@ modules) does not import Ray or torch; only training and loading a checkpoint do
 Modules: :mod:`~trainers.rllib.env_wrapper` (the env as RLlib sees it), :mod:`~.metrics` (episode
 metrics and per-iteration results), :mod:`~.algorithm` (TrainConfig mapped onto RLlib's PPO),
 :mod:`~.ray_setup` (Ray on loopback or a cluster), :mod:`~.checkpoints` (checkpoints and the policy
-rebuilt from one), :mod:`~.training` (the training loops) and :mod:`~.cli` (the command line).
+rebuilt from one), :mod:`~.training` (the training loops) and :mod:`~.launch` (starting a run
+from the command line).
 """
