@@ -22,7 +22,7 @@ import tracemalloc
 import numpy as np
 import torch
 
-from trainers.config import TrainConfig
+from trainers.config import TrainConfig, apply_set_options, build_configs
 from trainers.loop import build_learners, derived_seeds, train
 from uav_marl.config import EnvConfig
 from uav_marl.vector import UAVSemComVector
@@ -51,11 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layout", choices=("hybrid", "ep", "triple"), default="hybrid")
     parser.add_argument("--updates", type=int, default=60, help="PPO updates to time (default 60)")
     parser.add_argument("--tracemalloc", action="store_true", help="also report the peak of Python allocations")
+    parser.add_argument("--set", action="append", default=[], metavar="train.FIELD=VALUE",
+                        help="a TrainConfig field (train.FIELD) or EnvConfig field (FIELD) to change (repeatable)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
-    env_config = EnvConfig()
-    base = TrainConfig(layout=args.layout)
+    train_values: dict = {"layout": args.layout}
+    env_values: dict = {}
+    apply_set_options(args.set, train_values, env_values)
+    base, env_config = build_configs(train_values, env_values)
     train_config = base.replace(episodes=None, steps=args.updates * base.batch_size)
     torch.set_num_threads(train_config.torch_threads)
     collect = rollout_only(train_config, env_config, slots=10 * train_config.rollout_steps)
