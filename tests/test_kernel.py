@@ -110,6 +110,23 @@ def test_kernel_matches_reference(layout, num_users, num_channels):
         np.testing.assert_allclose(compiled.cnr, reference.cnr, rtol=RTOL, atol=0)
 
 
+def test_actions_of_any_layout_and_dtype_use_the_compiled_signature():
+    """Strided, float32, int8 and read-only actions are converted before the kernel, so each kernel
+    keeps the one signature it was compiled for (another would cost a compilation, ~3 s)."""
+    from uav_marl import kernel
+
+    sim = UAVSemComVector(4, "triple", EnvConfig())
+    sim.reset(seed=0)
+    wide = np.random.default_rng(0).uniform(-1, 1, (4, 20))
+    channel = np.arange(20, dtype=np.int8).reshape(4, 5) % 4
+    channel.setflags(write=False)
+    sim.step({"channel_agent": channel, "continuous_agent": wide[:, ::3][:, :7].astype(np.float32),
+              "power_agent": np.asfortranarray(wide[:, :5])})
+    sim.step({"channel_agent": channel.astype(np.float64), "continuous_agent": wide[:, 1:8],
+              "power_agent": np.broadcast_to(wide[0, :5], (4, 5))})
+    assert len(kernel.step_copies.signatures) == 1 and len(kernel.actions_valid.signatures) == 1
+
+
 def test_engine_is_checked():
     with pytest.raises(ValueError, match="engine"):
         UAVSemComVector(1, "hybrid", engine="numba")

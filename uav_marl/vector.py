@@ -375,12 +375,12 @@ class UAVSemComVector:
         if self._joint_channel or channel.dtype.kind == "f":
             channel = self._decode_channel(channel)
         else:  # the kernel checks the range
-            channel = channel.astype(np.int64, copy=False)
-        continuous = self._batched(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT],
-                                   self._act_spaces[CONTINUOUS_AGENT].shape).astype(np.float64, copy=False)
+            channel = self._kernel_input(channel, np.int64)
+        continuous = self._kernel_input(self._batched(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT],
+                                                      self._act_spaces[CONTINUOUS_AGENT].shape), np.float64)
         if self.layout == "triple":
-            power = self._batched(POWER_AGENT, actions[POWER_AGENT],
-                                  self._act_spaces[POWER_AGENT].shape).astype(np.float64, copy=False)
+            power = self._kernel_input(self._batched(POWER_AGENT, actions[POWER_AGENT],
+                                                     self._act_spaces[POWER_AGENT].shape), np.float64)
         else:
             power = self._no_power_action
         if not kernel.actions_valid(channel, continuous, power, self._m):
@@ -391,6 +391,13 @@ class UAVSemComVector:
                                  self._kernel_params, self._obs_channel_size, self._obs_continuous_size)
         self.remaining_bits, self.uav_xy_m, self.cnr = out[5], out[10], out[16]
         return out[:16], self._observation_dict(out[17], out[18])
+
+    @staticmethod
+    def _kernel_input(arr: np.ndarray, dtype: type) -> np.ndarray:
+        """``arr`` as a writable C-contiguous array of ``dtype``: numba compiles a kernel anew for every
+        other layout, dtype or read-only flag, so every input is brought to the one it was compiled for."""
+        out = np.ascontiguousarray(arr, dtype=dtype)
+        return out if out.flags.writeable else out.copy()
 
     def _raise_action_error(self, actions: Mapping[str, Any]) -> None:
         """Raise decode_actions' ValueError (naming the agent and index) for actions the fast path refused."""
