@@ -39,6 +39,7 @@ POWER_FROM_POWER_AGENT = 2  # 'triple': the power agent's action
 INV_LN2 = 1.0 / math.log(2.0)
 INV_LN10 = 1.0 / math.log(10.0)
 
+
 def _compiled(function):
     """numba.njit with the on-disk cache, or without it where numba finds no writable cache location."""
     try:
@@ -100,7 +101,7 @@ def _noma_sinr_of_copy(power, received, channel, num_channels, order, bucket_sta
     and the interference is the running sum from the last-decoded user back. Unscheduled users
     (channel 0) have zero received power, hence zero SINR.
 
-    power, received, sinr: (N,) W, W/W-normalised received power p Gamma, linear SINR (written).
+    power, received, sinr: (N,) transmit power W, received SNR p Gamma, linear SINR (written).
     channel: (N,) ints 0..M. order: (N,) and bucket_start: (M + 2,) int scratch arrays.
     """
     num_users = channel.shape[0]
@@ -109,7 +110,7 @@ def _noma_sinr_of_copy(power, received, channel, num_channels, order, bucket_sta
         bucket_start[channel[n] + 1] += 1
     for c in range(num_channels + 1):
         bucket_start[c + 1] += bucket_start[c]
-    for n in range(num_users):  # bucket_start[c] walks through bucket c - 1 while filling it
+    for n in range(num_users):  # bucket_start[c] walks from the start of bucket c to its end
         c = channel[n]
         order[bucket_start[c]] = n
         bucket_start[c] += 1
@@ -185,7 +186,8 @@ def _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, r
 @_compiled
 def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
                    cnr, obs_channel, obs_continuous):
-    """Draw the CNR of the given copies (reset ones) and write their observation rows, in place.
+    """The CNR of the given copies (reset ones) from their next fading slot, and their observation
+    rows, written in place.
 
     copies: (K,) int copy indices, each with a fading slot left. Other arrays as in step_copies.
     """
