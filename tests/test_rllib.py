@@ -74,6 +74,16 @@ def test_reward_scale_only_scales_rewards():
         np.testing.assert_array_equal(i1[agent]["delivered_bits"], i2[agent]["delivered_bits"])
 
 
+def test_env_creator_defaults_are_the_train_config_defaults():
+    from trainers.config import TrainConfig
+
+    env = env_wrapper.env_creator({"config": {}})
+    defaults = TrainConfig()
+    assert env.reward_scale == defaults.reward_scale
+    assert env.truncation_ends_task is (not defaults.bootstrap_truncation)
+    assert env.possible_agents == list(LAYOUTS[defaults.layout])
+
+
 @pytest.mark.parametrize("ends_task", [False, True])
 def test_truncation_reported_as_termination_when_not_bootstrapping(ends_task):
     env = env_wrapper.env_creator({"layout": "hybrid", "config": {"max_time_s": 3.0},

@@ -73,7 +73,7 @@ def test_env_entry_may_be_a_mapping_or_a_file(tmp_path):
 
 
 def test_run_config_yaml_reproduces_the_run(tmp_path):
-    from trainers.loop import write_run_config
+    from trainers.logger import write_run_config
     train = TrainConfig(seed=7, layout="triple", hidden_sizes=(32, 16))
     env = EnvConfig(num_users=4)
     write_run_config(tmp_path, train, env)

@@ -128,8 +128,8 @@ def test_truncation_bootstraps_and_termination_does_not():
     assert learner._rewards[0][0].item() == pytest.approx(0.5 * -1.0 + 0.9 * v_final, rel=1e-6)
     assert learner._rewards[0][1].item() == pytest.approx(-0.5)
     assert learner._dones[0].tolist() == [1.0, 1.0]
+    learner.act(obs)
     with pytest.raises(ValueError, match="final_obs"):
-        learner.act(obs)
         learner.observe(np.zeros(2), np.zeros(2, bool), np.array([True, False]), None)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import tempfile
 import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,41 @@ _NDARRAY = "__ndarray__"
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt, of another format or does not fit the configuration."""
+
+
+@dataclass
+class RunState:
+    """The training loop's counters and buffers: what a checkpoint holds besides the learners, the
+    simulator and torch's RNG (its ``loop`` entry).
+
+    ``obs`` are the agents' current (B, obs) observations, ``ep_return`` the returns of the running
+    episodes, ``history`` one list per column of the finished episodes, ``updates`` the rows of
+    metrics.csv; ``wall_time_s`` is the training time before the current call of ``train``.
+    """
+
+    obs: dict[str, np.ndarray]
+    ep_return: dict[str, np.ndarray]
+    history: dict[str, list]
+    updates: list[dict[str, float]] = field(default_factory=list)
+    update: int = 0
+    global_step: int = 0
+    episodes: int = 0
+    wall_time_s: float = 0.0
+
+    def to_payload(self, wall_time_s: float) -> dict[str, Any]:
+        """The checkpoint's ``loop`` entry, with the training time so far."""
+        return to_storable({"update": self.update, "global_step": self.global_step, "episodes": self.episodes,
+                            "wall_time_s": wall_time_s, "obs": self.obs, "ep_return": self.ep_return,
+                            "history": self.history, "updates": self.updates})
+
+    @classmethod
+    def from_payload(cls, payload: dict[str, Any], agents: tuple[str, ...]) -> RunState:
+        loop = from_storable(payload)
+        return cls(obs={a: np.asarray(loop["obs"][a], dtype=np.float32) for a in agents},
+                   ep_return={a: np.asarray(loop["ep_return"][a], dtype=np.float64) for a in agents},
+                   history={k: list(v) for k, v in loop["history"].items()}, updates=list(loop["updates"]),
+                   update=int(loop["update"]), global_step=int(loop["global_step"]), episodes=int(loop["episodes"]),
+                   wall_time_s=float(loop["wall_time_s"]))
 
 
 def to_storable(obj: Any) -> Any:

@@ -1,44 +1,45 @@
 """The shared rollout loop: every agent's learner acts on its own observations of the same B copies.
 
 ``train(train_config, env_config)`` is the whole of ``uav-marl train``: seeding, the batched
-simulator, per-agent rollouts and updates, logging (TensorBoard, ``metrics.csv``, ``episodes.csv``),
-checkpoints and resume. It returns a :class:`TrainResult` whose :meth:`~TrainResult.policy` plugs
-into :func:`uav_marl.evaluation.run_episodes`.
+simulator, per-agent rollouts and updates, logging (:mod:`trainers.logger`: TensorBoard,
+``metrics.csv``, ``episodes.csv``), checkpoints (:mod:`trainers.checkpoint`) and resume. It returns
+a :class:`TrainResult` whose :meth:`~TrainResult.policy` plugs into
+:func:`uav_marl.evaluation.run_episodes`.
 
 Per slot the loop calls ``act`` on every learner, steps the simulator once, and hands every learner
 its own reward, the shared ``terminated`` / ``truncated`` flags and, where a copy finished, its last
-observation (``final_obs``) to bootstrap truncated episodes from; the simulator autoresets finished
-copies in the same step. Every ``rollout_steps`` slots each learner updates on its own data.
+observation (``final_obs``), from which a learner may bootstrap a truncated episode (PPOLearner does
+only with ``bootstrap_truncation``, off by default); the simulator autoresets finished copies in the
+same step. Every ``rollout_steps`` slots each learner updates on its own data.
 """
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-import yaml
 
 from trainers.checkpoint import (
     CHECKPOINT_NAME,
     FORMAT,
     VERSION,
     CheckpointError,
+    RunState,
     atomic_save,
-    atomic_write_text,
     from_storable,
     load_checkpoint,
     to_storable,
 )
 from trainers.config import TrainConfig
 from trainers.learner import Learner
+from trainers.logger import RunLogger, progress_bar, write_run_config
 from trainers.ppo import PPOLearner
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
@@ -151,126 +152,187 @@ class TrainResult:
 
 
 # ---------------------------------------------------------------------------------------------
-# Logging
-# ---------------------------------------------------------------------------------------------
-class RunLogger:
-    """metrics.csv (one row per update), episodes.csv (one row per episode) and TensorBoard."""
-
-    def __init__(self, out_dir: Path | None, agents: tuple[str, ...], resume_rows: tuple[int, int] | None,
-                 global_step: int) -> None:
-        self.out_dir = out_dir
-        self.agents = agents
-        self._writer = None
-        self._metrics_fh = self._episodes_fh = None
-        self._metrics_csv = self._episodes_csv = None
-        self._metric_fields: list[str] | None = None
-        self.episode_fields = ["episode", "global_step", "mission_time_s", "success",
-                               *(f"return/{a}" for a in agents)]
-        if out_dir is None:
-            return
-        out_dir.mkdir(parents=True, exist_ok=True)
-        if resume_rows is not None:
-            # Drop rows written after the checkpoint: the resumed run writes them again.
-            self._metric_fields = _truncate_csv(out_dir / "metrics.csv", resume_rows[0])
-            _truncate_csv(out_dir / "episodes.csv", resume_rows[1])
-        else:  # a fresh run replaces any earlier logs in the directory
-            for name in ("metrics.csv", "episodes.csv"):
-                (out_dir / name).unlink(missing_ok=True)
-        episodes_path = out_dir / "episodes.csv"
-        new_file = not episodes_path.exists() or episodes_path.stat().st_size == 0
-        self._episodes_fh = open(episodes_path, "a", newline="")
-        self._episodes_csv = csv.writer(self._episodes_fh)
-        if new_file:
-            self._episodes_csv.writerow(self.episode_fields)
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:  # tensorboard not installed: CSV logs only
-            SummaryWriter = None
-        if SummaryWriter is not None:
-            # Events logged after the checkpoint (or by an earlier run here) are dropped by TensorBoard.
-            purge = global_step + 1 if resume_rows is not None else 0
-            self._writer = SummaryWriter(str(out_dir / "tb"), purge_step=purge)
-
-    def episodes(self, rows: list[list[Any]]) -> None:
-        if self._episodes_csv is not None and rows:
-            self._episodes_csv.writerows(rows)
-
-    def update(self, row: dict[str, float]) -> None:
-        if self.out_dir is None:
-            return
-        if self._metrics_fh is None:
-            path = self.out_dir / "metrics.csv"
-            new = not path.exists() or path.stat().st_size == 0
-            if self._metric_fields is None or new:
-                self._metric_fields = list(row)
-            self._metrics_fh = open(path, "a", newline="")
-            self._metrics_csv = csv.DictWriter(self._metrics_fh, self._metric_fields, extrasaction="ignore",
-                                               restval="")
-            if new:
-                self._metrics_csv.writeheader()
-        self._metrics_csv.writerow(row)
-        if self._writer is not None:
-            step = int(row["global_step"])
-            for key, value in row.items():
-                if key in ("update", "global_step") or value is None or not math.isfinite(value):
-                    continue
-                tag = key if "/" in key and key.split("/")[0] in ("charts", "losses") else f"charts/{key}"
-                self._writer.add_scalar(tag, value, step)
-
-    def flush(self) -> None:
-        for fh in (self._metrics_fh, self._episodes_fh):
-            if fh is not None:
-                fh.flush()
-        if self._writer is not None:
-            self._writer.flush()
-
-    def close(self) -> None:
-        self.flush()
-        for fh in (self._metrics_fh, self._episodes_fh):
-            if fh is not None:
-                fh.close()
-        if self._writer is not None:
-            self._writer.close()
-
-
-def _truncate_csv(path: Path, rows: int) -> list[str] | None:
-    """Keep the header and the first ``rows`` data rows of a CSV file; return its header."""
-    if not path.exists():
-        return None
-    with open(path, newline="") as fh:
-        lines = list(csv.reader(fh))
-    if not lines:
-        return None
-    header, body = lines[0], lines[1:1 + rows]
-    import io
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(header)
-    writer.writerows(body)
-    atomic_write_text(path, buf.getvalue())
-    return header
-
-
-def _progress_bar(enabled: bool, config: TrainConfig, initial: int) -> Any:
-    if not enabled:
-        return None
-    from tqdm import tqdm
-    total = config.episodes if config.episodes is not None else config.steps
-    unit = "ep" if config.episodes is not None else "step"
-    return tqdm(total=total, initial=min(initial, total), unit=unit, dynamic_ncols=True, mininterval=1.0,
-                desc=f"train {config.layout}")
-
-
-def write_run_config(out_dir: Path, train_config: TrainConfig, env_config: EnvConfig) -> None:
-    """config.yaml: a train YAML (TrainConfig keys plus an ``env`` mapping) that reproduces the run."""
-    data = as_dict(train_config)
-    data["env"] = as_dict(env_config)
-    atomic_write_text(out_dir / "config.yaml", yaml.safe_dump(data, sort_keys=False))
-
-
-# ---------------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------------
+class EpisodeRow(NamedTuple):
+    """One finished episode: a row of episodes.csv and an entry of the history."""
+
+    episode: int
+    global_step: int
+    mission_time_s: float
+    success: bool
+    returns: tuple[float, ...]  # per agent, in agent order, undiscounted, env units
+
+    def csv_row(self) -> list[Any]:
+        return [self.episode, self.global_step, self.mission_time_s, self.success, *self.returns]
+
+
+class EpisodeTracker:
+    """The running episodes' returns (one per copy and agent), the history of finished episodes
+    and the window of recent ones that the progress bar shows."""
+
+    def __init__(self, state: RunState, agents: tuple[str, ...]) -> None:
+        self.state = state
+        self.agents = agents
+        self.recent_time = deque(state.history["mission_time_s"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
+        self.recent_success = deque(state.history["success"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
+
+    @staticmethod
+    def empty_history(agents: tuple[str, ...]) -> dict[str, list]:
+        return {key: [] for key in ("episode", "global_step", "mission_time_s", "success",
+                                    *(f"return/{a}" for a in agents))}
+
+    def add_rewards(self, rewards: dict[str, np.ndarray]) -> None:
+        for a in self.agents:
+            self.state.ep_return[a] += rewards[a]
+
+    def finish(self, done: np.ndarray, info: dict[str, np.ndarray]) -> list[EpisodeRow]:
+        """Record the episodes of the copies in ``done`` (which just ended) and restart their returns."""
+        state, rows = self.state, []
+        for i in np.flatnonzero(done):
+            row = EpisodeRow(state.episodes, state.global_step, float(info["mission_time_s"][i]),
+                             bool(info["success"][i]), tuple(float(state.ep_return[a][i]) for a in self.agents))
+            for key, value in zip(state.history, row.csv_row(), strict=True):
+                state.history[key].append(value)
+            rows.append(row)
+            self.recent_time.append(row.mission_time_s)
+            self.recent_success.append(row.success)
+            state.episodes += 1
+        for a in self.agents:
+            state.ep_return[a][done] = 0.0
+        return rows
+
+    def progress_text(self, steps_per_s: float) -> str:
+        if not self.recent_time:
+            return f"{steps_per_s:.0f} steps/s"
+        return (f"{steps_per_s:.0f} steps/s, T {np.mean(self.recent_time):.1f} s, "
+                f"success {np.mean(self.recent_success):.0%}")
+
+
+def update_row(state: RunState, finished: list[EpisodeRow], agents: tuple[str, ...], wall_time_s: float,
+               steps_per_s: float, metrics: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The metrics.csv row of an update: counters, the episodes that finished during its rollout
+    (means; NaN if none) and each learner's update metrics."""
+    def mean_or_nan(values: list[float]) -> float:
+        return float(np.mean(values)) if finished else math.nan
+
+    row: dict[str, float] = {
+        "update": state.update, "global_step": state.global_step, "episodes": state.episodes,
+        "wall_time_s": wall_time_s, "steps_per_s": steps_per_s,
+        "charts/mission_time_s": mean_or_nan([r.mission_time_s for r in finished]),
+        "charts/success_rate": mean_or_nan([r.success for r in finished]),
+    }
+    for j, a in enumerate(agents):
+        row[f"charts/return/{a}"] = mean_or_nan([r.returns[j] for r in finished])
+    for a in agents:
+        for key, value in metrics[a].items():
+            row[f"losses/{a}/{key}"] = float(value)
+    return row
+
+
+class TrainingRun:
+    """One call of :func:`train`: the learners, the simulator, the loop state and the logs."""
+
+    def __init__(self, cfg: TrainConfig, env_config: EnvConfig, out: Path | None,
+                 learners: Mapping[str, Learner] | None, checkpoint: dict[str, Any] | None) -> None:
+        self.cfg, self.env_config, self.out = cfg, env_config, out
+        seed_everything(cfg.seed)
+        self.learners = build_learners(cfg, env_config, learners)
+        self.agents = tuple(self.learners)
+        self.sim = UAVSemComVector(cfg.num_envs, cfg.layout, env_config, autoreset=True)
+        if checkpoint is None:
+            env_seed, _ = derived_seeds(cfg.seed, len(self.agents))
+            obs, _ = self.sim.reset(seed=env_seed)
+            self.state = RunState(obs=obs, ep_return={a: np.zeros(cfg.num_envs) for a in self.agents},
+                                  history=EpisodeTracker.empty_history(self.agents))
+        else:
+            self.state = self._restore(checkpoint)
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            write_run_config(out, cfg, env_config)
+        self.tracker = EpisodeTracker(self.state, self.agents)
+        resumed_rows = (len(self.state.updates), self.state.episodes) if checkpoint is not None else None
+        self.logger = RunLogger(out, self.agents, resumed_rows, self.state.global_step)
+        self.started = time.perf_counter()
+
+    def _restore(self, checkpoint: dict[str, Any]) -> RunState:
+        try:
+            for agent in self.agents:
+                self.learners[agent].load_state_dict(checkpoint["learners"][agent])
+            state = RunState.from_payload(checkpoint["loop"], self.agents)
+            self.sim.set_state(from_storable(checkpoint["env"]))
+            torch.set_rng_state(checkpoint["torch_rng"])
+        except (KeyError, RuntimeError, ValueError, TypeError) as err:
+            raise CheckpointError(f"checkpoint {checkpoint['path']} does not fit this configuration: "
+                                  f"{str(err).splitlines()[0][:300]}") from None
+        return state
+
+    def budget_spent(self) -> float:
+        if self.cfg.episodes is not None:
+            return self.state.episodes / self.cfg.episodes
+        return self.state.global_step / self.cfg.steps
+
+    def wall_time_s(self) -> float:
+        return self.state.wall_time_s + time.perf_counter() - self.started
+
+    def rollout(self) -> list[EpisodeRow]:
+        """``rollout_steps`` slots of every copy; returns the episodes that finished."""
+        cfg, state, finished = self.cfg, self.state, []
+        for _ in range(cfg.rollout_steps):
+            actions = {a: self.learners[a].act(state.obs[a]) for a in self.agents}
+            remaining_before = self.sim.remaining_bits
+            state.obs, rewards, terminated, truncated, info = self.sim.step(actions)
+            final_obs = info.get("final_obs")
+            shaping = 0.0
+            if cfg.potential_shaping > 0.0:
+                shaping = potential_shaping(remaining_before, info["remaining_bits"], info["done"],
+                                            self.env_config.data_bits, cfg.potential_shaping, cfg.gamma)
+            for a in self.agents:
+                learner = self.learners[a]
+                if getattr(learner, "utility_dims", 0):
+                    learner.observe_utility(info["utility_weight"], info["user_utility"])
+                learner.observe(rewards[a] + shaping, terminated, truncated,
+                                None if final_obs is None else final_obs[a])
+            self.tracker.add_rewards(rewards)
+            state.global_step += cfg.num_envs
+            if info["done"].any():
+                finished += self.tracker.finish(info["done"], info)
+        return finished
+
+    def update(self, finished: list[EpisodeRow], frac: float, started: float) -> dict[str, float]:
+        """Every learner's update on its rollout (``frac``: the budget spent before it, for the
+        learning-rate schedule), then the metrics.csv row (logged)."""
+        metrics = {a: self.learners[a].update(self.state.obs[a], frac) for a in self.agents}
+        self.state.update += 1
+        steps_per_s = self.cfg.batch_size / max(time.perf_counter() - started, 1e-9)
+        row = update_row(self.state, finished, self.agents, self.wall_time_s(), steps_per_s, metrics)
+        self.state.updates.append(row)
+        self.logger.episodes([r.csv_row() for r in finished])
+        self.logger.update(row)
+        return row
+
+    def save(self) -> None:
+        if self.out is None:
+            return
+        self.logger.flush()
+        payload = {
+            "format": FORMAT, "version": VERSION,
+            "train_config": as_dict(self.cfg), "env_config": as_dict(self.env_config), "agents": list(self.agents),
+            "learners": {a: self.learners[a].state_dict() for a in self.agents},
+            "loop": self.state.to_payload(self.wall_time_s()),
+            "env": to_storable(self.sim.get_state()),
+            "torch_rng": torch.get_rng_state(),
+        }
+        atomic_save(payload, self.out / CHECKPOINT_NAME)
+
+    def result(self) -> TrainResult:
+        history = {k: np.asarray(v, dtype=bool if k == "success" else
+                                 (np.int64 if k in ("episode", "global_step") else np.float64))
+                   for k, v in self.state.history.items()}
+        return TrainResult(self.learners, self.cfg, self.env_config, history, self.state.updates,
+                           self.state.global_step, self.wall_time_s(), self.out)
+
+
 def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_dir: str | Path | None = None,
           resume: bool = False, progress: bool = False, learners: Mapping[str, Learner] | None = None,
           stop_after_updates: int | None = None) -> TrainResult:
@@ -291,7 +353,6 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
     env_config = env_config if env_config is not None else EnvConfig()
     out = Path(out_dir) if out_dir is not None else None
     torch.set_num_threads(cfg.torch_threads)
-
     checkpoint = None
     if resume:
         if out is None:
@@ -299,144 +360,25 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
         if (out / CHECKPOINT_NAME).exists():
             checkpoint = load_checkpoint(out)
             check_compatible(checkpoint, cfg, env_config)
-
-    learner_objs = build_learners(cfg, env_config, learners)
-    agents = tuple(learner_objs)
-    sim = UAVSemComVector(cfg.num_envs, cfg.layout, env_config, autoreset=True)
-    env_seed, _ = derived_seeds(cfg.seed, len(agents))
-
-    # Loop state (everything a checkpoint must hold besides learners and env).
-    history: dict[str, list] = {key: [] for key in ("episode", "global_step", "mission_time_s", "success",
-                                                    *(f"return/{a}" for a in agents))}
-    updates: list[dict[str, float]] = []
-    update_idx = global_step = episodes_done = 0
-    wall_before = 0.0
-    ep_return = {a: np.zeros(cfg.num_envs) for a in agents}
-    if checkpoint is None:
-        obs, _ = sim.reset(seed=env_seed)
-        if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            write_run_config(out, cfg, env_config)
-    else:
-        try:
-            for agent in agents:
-                learner_objs[agent].load_state_dict(checkpoint["learners"][agent])
-            loop = from_storable(checkpoint["loop"])
-            sim.set_state(from_storable(checkpoint["env"]))
-            torch.set_rng_state(checkpoint["torch_rng"])
-        except (KeyError, RuntimeError, ValueError, TypeError) as err:
-            raise CheckpointError(f"checkpoint {checkpoint['path']} does not fit this configuration: "
-                                  f"{str(err).splitlines()[0][:300]}") from None
-        obs = {a: np.asarray(loop["obs"][a], dtype=np.float32) for a in agents}
-        ep_return = {a: np.asarray(loop["ep_return"][a], dtype=np.float64) for a in agents}
-        update_idx, global_step = int(loop["update"]), int(loop["global_step"])
-        episodes_done, wall_before = int(loop["episodes"]), float(loop["wall_time_s"])
-        history = {k: list(v) for k, v in loop["history"].items()}
-        updates = list(loop["updates"])
-        write_run_config(out, cfg, env_config)
-
-    logger = RunLogger(out, agents, (len(updates), episodes_done) if checkpoint is not None else None, global_step)
-    bar = _progress_bar(progress, cfg, episodes_done if cfg.episodes is not None else global_step)
-    recent_time = deque(history["mission_time_s"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
-    recent_success = deque(history["success"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
-
-    def budget_spent() -> float:
-        if cfg.episodes is not None:
-            return episodes_done / cfg.episodes
-        return global_step / cfg.steps
-
-    def save() -> None:
-        if out is None:
-            return
-        logger.flush()
-        payload = {
-            "format": FORMAT, "version": VERSION,
-            "train_config": as_dict(cfg), "env_config": as_dict(env_config), "agents": list(agents),
-            "learners": {a: learner_objs[a].state_dict() for a in agents},
-            "loop": to_storable({"update": update_idx, "global_step": global_step, "episodes": episodes_done,
-                                 "wall_time_s": wall_before + (time.perf_counter() - start),
-                                 "obs": obs, "ep_return": ep_return, "history": history, "updates": updates}),
-            "env": to_storable(sim.get_state()),
-            "torch_rng": torch.get_rng_state(),
-        }
-        atomic_save(payload, out / CHECKPOINT_NAME)
-
-    start = time.perf_counter()
+    run = TrainingRun(cfg, env_config, out, learners, checkpoint)
+    bar = progress_bar(progress, cfg, run.state.episodes if cfg.episodes is not None else run.state.global_step)
     updates_this_call = 0
     try:
-        while budget_spent() < 1.0 and (stop_after_updates is None or updates_this_call < stop_after_updates):
-            frac = budget_spent()
-            t_update = time.perf_counter()
-            new_episode_rows: list[list[Any]] = []
-            for _ in range(cfg.rollout_steps):
-                actions = {a: learner_objs[a].act(obs[a]) for a in agents}
-                remaining_before = sim.remaining_bits
-                obs, rewards, terminated, truncated, info = sim.step(actions)
-                final_obs = info.get("final_obs")
-                shaping = 0.0
-                if cfg.potential_shaping > 0.0:
-                    shaping = potential_shaping(remaining_before, info["remaining_bits"], info["done"],
-                                                env_config.data_bits, cfg.potential_shaping, cfg.gamma)
-                for a in agents:
-                    if getattr(learner_objs[a], "utility_dims", 0):
-                        learner_objs[a].observe_utility(info["utility_weight"], info["user_utility"])
-                    learner_objs[a].observe(rewards[a] + shaping, terminated, truncated,
-                                            None if final_obs is None else final_obs[a])
-                    ep_return[a] += rewards[a]
-                global_step += cfg.num_envs
-                done = info["done"]
-                if done.any():
-                    for i in np.flatnonzero(done):
-                        row = [episodes_done, global_step, float(info["mission_time_s"][i]),
-                               bool(info["success"][i]), *(float(ep_return[a][i]) for a in agents)]
-                        for key, value in zip(history, row, strict=True):
-                            history[key].append(value)
-                        new_episode_rows.append(row)
-                        recent_time.append(row[2])
-                        recent_success.append(row[3])
-                        episodes_done += 1
-                    for a in agents:
-                        ep_return[a][done] = 0.0
-            metrics = {a: learner_objs[a].update(obs[a], frac) for a in agents}
-            update_idx += 1
+        while run.budget_spent() < 1.0 and (stop_after_updates is None or updates_this_call < stop_after_updates):
+            frac, started = run.budget_spent(), time.perf_counter()
+            row = run.update(run.rollout(), frac, started)
             updates_this_call += 1
-            elapsed = time.perf_counter() - t_update
-            row: dict[str, float] = {
-                "update": update_idx, "global_step": global_step, "episodes": episodes_done,
-                "wall_time_s": wall_before + time.perf_counter() - start,
-                "steps_per_s": cfg.batch_size / max(elapsed, 1e-9),
-                "charts/mission_time_s": float(np.mean([r[2] for r in new_episode_rows]))
-                if new_episode_rows else math.nan,
-                "charts/success_rate": float(np.mean([r[3] for r in new_episode_rows]))
-                if new_episode_rows else math.nan,
-            }
-            for j, a in enumerate(agents):
-                row[f"charts/return/{a}"] = (float(np.mean([r[4 + j] for r in new_episode_rows]))
-                                             if new_episode_rows else math.nan)
-            for a in agents:
-                for key, value in metrics[a].items():
-                    row[f"losses/{a}/{key}"] = float(value)
-            updates.append(row)
-            logger.episodes(new_episode_rows)
-            logger.update(row)
             if bar is not None:
-                bar.update((episodes_done if cfg.episodes is not None else global_step) - bar.n)
-                bar.set_postfix_str(f"{row['steps_per_s']:.0f} steps/s, T {np.mean(recent_time):.1f} s, "
-                                    f"success {np.mean(recent_success):.0%}" if recent_time else
-                                    f"{row['steps_per_s']:.0f} steps/s", refresh=False)
-            if update_idx % cfg.checkpoint_every == 0:
-                save()
-        save()
+                bar.update((run.state.episodes if cfg.episodes is not None else run.state.global_step) - bar.n)
+                bar.set_postfix_str(run.tracker.progress_text(row["steps_per_s"]), refresh=False)
+            if run.state.update % cfg.checkpoint_every == 0:
+                run.save()
+        run.save()
     finally:
         if bar is not None:
             bar.close()
-        logger.close()
-
-    hist = {k: np.asarray(v, dtype=bool if k == "success" else (np.int64 if k in ("episode", "global_step")
-                                                                  else np.float64))
-            for k, v in history.items()}
-    return TrainResult(learner_objs, cfg, env_config, hist, updates, global_step,
-                       wall_before + time.perf_counter() - start, out)
+        run.logger.close()
+    return run.result()
 
 
 def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_config: EnvConfig) -> None:

@@ -409,8 +409,9 @@ class PPOLearner:
     @torch.no_grad()
     def observe(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
                 final_obs: np.ndarray | None = None) -> None:
-        """Record the (B,) rewards of the last ``act``. A truncated copy (T_max reached) bootstraps
-        from its last observation: r += gamma V(final_obs); a terminated one does not."""
+        """Record the (B,) rewards of the last ``act``. With ``bootstrap_truncation`` (off by default) a
+        truncated copy (T_max reached) bootstraps from its last observation, r += gamma V(final_obs);
+        otherwise, and always for a terminated copy, the episode ends there."""
         cfg = self.config
         reward_t = torch.as_tensor(reward, dtype=torch.float32) * cfg.reward_scale
         truncated = np.asarray(truncated, dtype=bool)

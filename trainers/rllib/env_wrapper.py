@@ -8,6 +8,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from trainers.config import TrainConfig
 from uav_marl.config import EnvConfig, as_dict, from_mapping
 
 ENV_ID = "uav_semcom_v0_rllib"
@@ -35,7 +36,7 @@ def _parallel_pettingzoo_env_class() -> type:
         there either. Infos are untouched: mission time and success stay the env's.
         """
 
-        def __init__(self, env: Any, reward_scale: float = 1.0, truncation_ends_task: bool = False) -> None:
+        def __init__(self, env: Any, *, reward_scale: float, truncation_ends_task: bool) -> None:
             super().__init__(env)
             self.reward_scale = float(reward_scale)
             self.truncation_ends_task = bool(truncation_ends_task)
@@ -68,15 +69,19 @@ def _parallel_pettingzoo_env_class() -> type:
 
 
 def env_creator(env_context: dict) -> Any:
-    """RLlib env factory: ``env_context`` holds ``layout``, ``config`` (EnvConfig as a dict) and
-    ``reward_scale``; RLlib adds its worker/vector indices, which are ignored."""
+    """RLlib env factory: ``env_context`` holds ``layout``, ``config`` (EnvConfig as a dict),
+    ``reward_scale`` and ``truncation_ends_task`` (see :func:`env_context`; missing entries take the
+    TrainConfig defaults, as the native learner would); RLlib adds its worker/vector indices, which
+    are ignored."""
     from uav_marl.env import parallel_env
 
+    defaults = TrainConfig()
     config = from_mapping(EnvConfig, dict(env_context.get("config") or {}))
-    raw = parallel_env(layout=env_context.get("layout", "hybrid"), config=config,
+    raw = parallel_env(layout=env_context.get("layout", defaults.layout), config=config,
                        render_mode=env_context.get("render_mode"))
-    return _parallel_pettingzoo_env_class()(raw, reward_scale=env_context.get("reward_scale", 1.0),
-                                            truncation_ends_task=env_context.get("truncation_ends_task", False))
+    return _parallel_pettingzoo_env_class()(
+        raw, reward_scale=env_context.get("reward_scale", defaults.reward_scale),
+        truncation_ends_task=env_context.get("truncation_ends_task", not defaults.bootstrap_truncation))
 
 
 def register() -> None:
@@ -86,7 +91,7 @@ def register() -> None:
     register_env(ENV_ID, env_creator)
 
 
-def env_context(layout: str, env_config: EnvConfig, reward_scale: float = 1.0,
-                truncation_ends_task: bool = False) -> dict:
+def env_context(layout: str, env_config: EnvConfig, reward_scale: float, truncation_ends_task: bool) -> dict:
+    """The env_config RLlib hands to :func:`env_creator` in every env runner."""
     return {"layout": layout, "config": as_dict(env_config), "reward_scale": float(reward_scale),
             "truncation_ends_task": bool(truncation_ends_task)}

@@ -1,0 +1,131 @@
+"""What a native run writes besides its checkpoint: ``metrics.csv`` (one row per update),
+``episodes.csv`` (one row per finished episode), TensorBoard events under ``tb/``, ``config.yaml``
+and the progress bar."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from trainers.checkpoint import atomic_write_text
+from trainers.config import TrainConfig
+from uav_marl.config import EnvConfig, as_dict
+
+
+class RunLogger:
+    """metrics.csv (one row per update), episodes.csv (one row per episode) and TensorBoard."""
+
+    def __init__(self, out_dir: Path | None, agents: tuple[str, ...], resume_rows: tuple[int, int] | None,
+                 global_step: int) -> None:
+        self.out_dir = out_dir
+        self.agents = agents
+        self._writer = None
+        self._metrics_fh = self._episodes_fh = None
+        self._metrics_csv = self._episodes_csv = None
+        self._metric_fields: list[str] | None = None
+        self.episode_fields = ["episode", "global_step", "mission_time_s", "success",
+                               *(f"return/{a}" for a in agents)]
+        if out_dir is None:
+            return
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if resume_rows is not None:
+            # Drop rows written after the checkpoint: the resumed run writes them again.
+            self._metric_fields = _truncate_csv(out_dir / "metrics.csv", resume_rows[0])
+            _truncate_csv(out_dir / "episodes.csv", resume_rows[1])
+        else:  # a fresh run replaces any earlier logs in the directory
+            for name in ("metrics.csv", "episodes.csv"):
+                (out_dir / name).unlink(missing_ok=True)
+        episodes_path = out_dir / "episodes.csv"
+        new_file = not episodes_path.exists() or episodes_path.stat().st_size == 0
+        self._episodes_fh = open(episodes_path, "a", newline="")
+        self._episodes_csv = csv.writer(self._episodes_fh)
+        if new_file:
+            self._episodes_csv.writerow(self.episode_fields)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard not installed: CSV logs only
+            SummaryWriter = None
+        if SummaryWriter is not None:
+            # Events logged after the checkpoint (or by an earlier run here) are dropped by TensorBoard.
+            purge = global_step + 1 if resume_rows is not None else 0
+            self._writer = SummaryWriter(str(out_dir / "tb"), purge_step=purge)
+
+    def episodes(self, rows: list[list[Any]]) -> None:
+        if self._episodes_csv is not None and rows:
+            self._episodes_csv.writerows(rows)
+
+    def update(self, row: dict[str, float]) -> None:
+        if self.out_dir is None:
+            return
+        if self._metrics_fh is None:
+            path = self.out_dir / "metrics.csv"
+            new = not path.exists() or path.stat().st_size == 0
+            if self._metric_fields is None or new:
+                self._metric_fields = list(row)
+            self._metrics_fh = open(path, "a", newline="")
+            self._metrics_csv = csv.DictWriter(self._metrics_fh, self._metric_fields, extrasaction="ignore",
+                                               restval="")
+            if new:
+                self._metrics_csv.writeheader()
+        self._metrics_csv.writerow(row)
+        if self._writer is not None:
+            step = int(row["global_step"])
+            for key, value in row.items():
+                if key in ("update", "global_step") or value is None or not math.isfinite(value):
+                    continue
+                tag = key if "/" in key and key.split("/")[0] in ("charts", "losses") else f"charts/{key}"
+                self._writer.add_scalar(tag, value, step)
+
+    def flush(self) -> None:
+        for fh in (self._metrics_fh, self._episodes_fh):
+            if fh is not None:
+                fh.flush()
+        if self._writer is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        self.flush()
+        for fh in (self._metrics_fh, self._episodes_fh):
+            if fh is not None:
+                fh.close()
+        if self._writer is not None:
+            self._writer.close()
+
+
+def _truncate_csv(path: Path, rows: int) -> list[str] | None:
+    """Keep the header and the first ``rows`` data rows of a CSV file; return its header."""
+    if not path.exists():
+        return None
+    with open(path, newline="") as fh:
+        lines = list(csv.reader(fh))
+    if not lines:
+        return None
+    header, body = lines[0], lines[1:1 + rows]
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(header)
+    writer.writerows(body)
+    atomic_write_text(path, buf.getvalue())
+    return header
+
+
+def progress_bar(enabled: bool, config: TrainConfig, initial: int) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    total = config.episodes if config.episodes is not None else config.steps
+    unit = "ep" if config.episodes is not None else "step"
+    return tqdm(total=total, initial=min(initial, total), unit=unit, dynamic_ncols=True, mininterval=1.0,
+                desc=f"train {config.layout}")
+
+
+def write_run_config(out_dir: Path, train_config: TrainConfig, env_config: EnvConfig) -> None:
+    """config.yaml: a train YAML (TrainConfig keys plus an ``env`` mapping) that reproduces the run."""
+    data = as_dict(train_config)
+    data["env"] = as_dict(env_config)
+    atomic_write_text(out_dir / "config.yaml", yaml.safe_dump(data, sort_keys=False))
