@@ -57,6 +57,14 @@ def test_configs_from_args_like_the_native_cli(tmp_path):
         rllib_configs("--set", "no_such_field=1")
 
 
+def test_rllib_runs_start_from_the_options_it_can_honour():
+    train, _ = rllib_configs()
+    native, _ = configs_from_args(train_parser().parse_args([]), train_parser())
+    assert (native.channel_head, native.utility_advantage) == ("per_user", True)
+    assert (train.channel_head, train.utility_advantage) == ("mlp", False)
+    algorithm.check_supported(train)  # the rllib backend's defaults are accepted
+
+
 def test_budget_and_envs_per_runner():
     train, env = rllib_configs("--episodes", "10")
     assert algorithm.budget_env_steps(train, env) == 10 * env.max_steps
@@ -65,7 +73,9 @@ def test_budget_and_envs_per_runner():
 
 
 @pytest.mark.parametrize("override", ["train.clip_vloss=true", "train.target_kl=0.02", "train.norm_adv=false",
-                                      "train.utility_advantage=true", "train.potential_shaping=10"])
+                                      "train.utility_advantage=true", "train.potential_shaping=10",
+                                      "train.normalize_obs=true", "train.squash_actions=true",
+                                      "train.channel_head=per_user"])
 def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
     train, _ = rllib_configs("--set", override)
     with pytest.raises(ConfigError, match="rllib backend"):

@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
-from trainers.config import TrainConfig, apply_set_options, build_configs, layout_from_flags, load_train_yaml
+from trainers.config import (
+    RLLIB_BASE_VALUES,
+    TrainConfig,
+    apply_set_options,
+    build_configs,
+    layout_from_flags,
+    load_train_yaml,
+)
 from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint, read_checkpoint_meta
 from uav_marl import __version__
 from uav_marl.cli import baseline_main
@@ -102,6 +109,8 @@ def _config_file_values(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
 def configs_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig]:
     """Defaults < --config file < --env-config file < --set < explicit flags (both backends)."""
     train_values, env_values = _config_file_values(args.config) if args.config else ({}, {})
+    if args.backend == "rllib":
+        train_values = {**RLLIB_BASE_VALUES, **train_values}
     if args.env_config:
         env_values.update(load_yaml(args.env_config))
     apply_set_options(args.set, train_values, env_values)

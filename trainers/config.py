@@ -75,7 +75,7 @@ class TrainConfig:
                                        "docs/training.md: bootstrapping there traps the learners)")
     normalize_obs: bool = _spec(False, "standardise each learner's observations by running mean and variance "
                                 "(kept in checkpoints; frozen in predict)")
-    utility_advantage: bool = _spec(False, "the continuous agent's eta dimensions learn from their own advantage, "
+    utility_advantage: bool = _spec(True, "the continuous agent's eta dimensions learn from their own advantage, "
                                     "w_n (u_n - V_u,n(s)) of the utility part of the reward (eta changes nothing "
                                     "else); the other dimensions from the full reward's GAE (docs/training.md)")
     potential_shaping: float = _spec(0.0, "coef of the potential Phi(s) = -coef mean_n (U_res,n/U)^2 whose "
@@ -88,7 +88,7 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP", low=1)
     activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
     log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=-20, high=2)
-    channel_head: str = _spec("mlp", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
+    channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
@@ -125,6 +125,12 @@ class TrainConfig:
     def replace(self, **changes: Any) -> TrainConfig:
         """A validated copy with some fields changed; unknown names raise ConfigError."""
         return from_mapping(TrainConfig, as_dict(self), **changes)
+
+
+# Learner options RLlib's PPO has no counterpart for. A --backend rllib run starts from these values
+# instead of the native defaults; choosing the native ones explicitly there is refused
+# (trainers.rllib.algorithm.check_supported).
+RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False}
 
 
 def field_docs() -> list[tuple[str, Any, str, str]]:

@@ -74,7 +74,8 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
     ``custom``. Used by training and to rebuild learners from a checkpoint."""
     custom = dict(custom or {})
     if train_config.channel_head == "per_user" and env_config.channel_action != "multidiscrete":
-        raise ConfigError("channel_head: 'per_user' needs channel_action 'multidiscrete' (one choice per user)")
+        raise ConfigError("channel_head: 'per_user' (the default) needs channel_action 'multidiscrete' (one choice "
+                          "per user); with the joint code use --set train.channel_head=mlp")
     probe = UAVSemComVector(1, train_config.layout, env_config)
     unknown = sorted(set(custom) - set(probe.agents))
     if unknown:

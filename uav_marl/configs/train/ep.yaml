@@ -23,13 +23,13 @@ norm_adv: true  # normalise advantages per minibatch (zero mean, unit std); allo
 target_kl: null  # stop an update's epochs early when the approximate KL exceeds this; null never stops; allowed (0, inf)
 bootstrap_truncation: false  # true: a copy truncated at T_max bootstraps r + gamma V(final_obs); false (default): T_max ends the task, as its fail_penalty says (see docs/training.md: bootstrapping there traps the learners); allowed any value
 normalize_obs: false  # standardise each learner's observations by running mean and variance (kept in checkpoints; frozen in predict); allowed any value
-utility_advantage: false  # the continuous agent's eta dimensions learn from their own advantage, w_n (u_n - V_u,n(s)) of the utility part of the reward (eta changes nothing else); the other dimensions from the full reward's GAE (docs/training.md); allowed any value
+utility_advantage: true  # the continuous agent's eta dimensions learn from their own advantage, w_n (u_n - V_u,n(s)) of the utility part of the reward (eta changes nothing else); the other dimensions from the full reward's GAE (docs/training.md); allowed any value
 potential_shaping: 0.0  # coef of the potential Phi(s) = -coef mean_n (U_res,n/U)^2 whose shaping gamma Phi(s') - Phi(s) every learner adds to its reward (0 = off); policy-invariant, dense (docs/training.md); reward units; allowed [0, inf)
 reward_scale: 0.1  # rewards are multiplied by this before learning (returns of ~-40..-200 become ~-4..-20); logs keep the env's units; allowed (0, inf)
 hidden_sizes: [64, 64]  # hidden layer widths of every actor and critic MLP; allowed [1, inf)
 activation: tanh  # hidden activation; allowed one of 'tanh', 'relu'
 log_std_init: -0.5  # initial log standard deviation of the Gaussian heads; allowed [-20, 2]
-channel_head: mlp  # channel agent's head: 'mlp' (a linear layer per user and channel) or 'per_user' (one scorer shared by every user-channel pair; factorised channels only); allowed one of 'mlp', 'per_user'
+channel_head: per_user  # channel agent's head: 'mlp' (a linear layer per user and channel) or 'per_user' (one scorer shared by every user-channel pair; factorised channels only); allowed one of 'mlp', 'per_user'
 squash_actions: false  # Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), instead of a Gaussian clipped into the space: reaches the bounds smoothly; allowed any value
 state_dependent_std: false  # Gaussian log-std from a head on the actor features instead of a free parameter per dimension; allowed any value
 checkpoint_every: 25  # updates between two checkpoints (one is always written at the end); allowed [1, inf)
