@@ -44,7 +44,7 @@ class TrainConfig:
     seed: int = _spec(0, "one seed for torch (network init, sampling, minibatches) and the env copies", low=0)
 
     # Budget: exactly one of episodes / steps ---------------------------------------------------
-    episodes: int | None = _spec(60000, "budget in finished episodes (the paper trains 5000); training stops "
+    episodes: int | None = _spec(30000, "budget in finished episodes (the paper trains 5000); training stops "
                                  "after the update in which it is reached; null to budget by steps", low=1)
     steps: int | None = _spec(None, "budget in env steps (slots summed over copies), rounded up to whole "
                               "updates; used when episodes is null", low=1)

@@ -4,7 +4,7 @@
 # entry (a mapping of EnvConfig fields or the path of an EnvConfig YAML) sets the system.
 layout: hybrid  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple'
 seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, inf)
-episodes: 60000  # budget in finished episodes (the paper trains 5000); training stops after the update in which it is reached; null to budget by steps; allowed [1, inf)
+episodes: 30000  # budget in finished episodes (the paper trains 5000); training stops after the update in which it is reached; null to budget by steps; allowed [1, inf)
 steps: null  # budget in env steps (slots summed over copies), rounded up to whole updates; used when episodes is null; allowed [1, inf)
 num_envs: 64  # B, copies of the system stepped together; allowed [1, 4096]
 rollout_steps: 32  # slots per copy collected between two updates; allowed [1, 100000]
