@@ -39,6 +39,7 @@ import numpy as np
 
 from uav_marl.config import as_dict
 from uav_marl.configs import CONFIG_DIR
+from uav_marl.vector import LAYOUTS
 
 ROOT = Path(__file__).resolve().parents[1]
 CURVE_POINTS = 10
@@ -183,7 +184,6 @@ def run_native(spec: dict) -> dict[str, Any]:
 def run_rllib(spec: dict) -> dict[str, Any]:
     t0 = time.perf_counter()
     from trainers.rllib import checkpoints, ray_setup, training
-    from uav_marl.vector import LAYOUTS
 
     ray_setup.loopback_environment(None)
     import ray
@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "--child":
         return child_main(*argv[1:4])
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--layout", choices=("hybrid", "ep", "triple"), default="hybrid")
+    parser.add_argument("--layout", choices=tuple(LAYOUTS), default="hybrid")
     parser.add_argument("--steps", type=int, default=102400, help="env steps for each trainer (whole updates)")
     parser.add_argument("--env-config", default=str(CONFIG_DIR / "easy.yaml"),
                         help="EnvConfig YAML ('' for the defaults); easy.yaml learns visibly within 100k steps")

@@ -269,3 +269,20 @@ def test_import_without_torch_or_supersuit():
             "print('ok')")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_joint_channel_code_is_what_the_env_decodes():
+    """uav_marl.actions.joint_channel_code (used by the baselines, the SuperSuit adapter and the
+    Gymnasium view) encodes channels exactly as the env's joint action space decodes them."""
+    from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, EnvConfig, UAVSemComVector
+    from uav_marl.actions import joint_channel_code
+
+    channels = np.random.default_rng(0).integers(0, 4, size=(6, 5))
+    continuous = np.zeros((6, 12), np.float32)
+    infos = []
+    for channel_action, action in (("joint", joint_channel_code(channels, 3)), ("multidiscrete", channels)):
+        sim = UAVSemComVector(6, "hybrid", EnvConfig(channel_action=channel_action), autoreset=False)
+        sim.reset(seed=1)
+        infos.append(sim.step({CHANNEL_AGENT: action, CONTINUOUS_AGENT: continuous})[4])
+    np.testing.assert_array_equal(infos[0]["channel"], channels)
+    np.testing.assert_array_equal(infos[0]["channel"], infos[1]["channel"])

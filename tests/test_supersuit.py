@@ -13,7 +13,8 @@ from pettingzoo.test import parallel_api_test
 
 import uav_marl
 from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT
-from uav_marl.wrappers import box_to_index, homogenize, supersuit_vec_env
+from uav_marl.actions import box_to_index
+from uav_marl.wrappers import homogenize, supersuit_vec_env
 
 
 @pytest.mark.parametrize("layout", ["hybrid", "ep", "triple"])

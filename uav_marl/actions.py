@@ -1,4 +1,6 @@
-"""From physical decisions to the normalised actions of every agent, for non-learning policies.
+"""The action codec: from physical decisions to the normalised actions of every agent (for
+non-learning policies), the joint channel code, and channels read from values in [-1, 1] (for the
+SuperSuit adapter and the Gymnasium view).
 
 A policy is a callable ``policy(observations, sim) -> actions``: it receives each agent's (B, obs)
 observations and the :class:`~uav_marl.vector.UAVSemComVector` and returns each agent's normalised
@@ -18,11 +20,26 @@ from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT, UAVSem
 Policy = Callable[[dict[str, np.ndarray], UAVSemComVector], dict[str, np.ndarray]]
 
 
+def joint_channel_code(channels: np.ndarray, num_channels: int) -> np.ndarray:
+    """The ``channel_action="joint"`` action of (..., N) channel indices in 0..M:
+    ``sum_n I_n (M+1)^(n-1)``, an integer in [0, (M+1)^N)."""
+    channels = np.asarray(channels, dtype=np.int64)
+    return np.sum(channels * (num_channels + 1) ** np.arange(channels.shape[-1], dtype=np.int64), axis=-1)
+
+
+def box_to_index(x: np.ndarray, n: np.ndarray | int) -> np.ndarray:
+    """Map values in [-1, 1] to integers 0..n-1 by cutting [-1, 1] into n equal bins.
+
+    ``index = min(floor((clip(x, -1, 1) + 1) / 2 * n), n - 1)``; ``n`` broadcasts against ``x``.
+    """
+    n = np.asarray(n, dtype=np.int64)
+    scaled = np.floor((np.clip(np.asarray(x, dtype=np.float64), -1.0, 1.0) + 1.0) * 0.5 * n)
+    return np.minimum(scaled.astype(np.int64), n - 1)
+
+
 def best_model_scale(config: EnvConfig) -> float:
     """eta* maximising the per-bit utility at the config's lambda (see physics.optimal_model_scale)."""
-    full_scale_energy_j = float(physics.computation_energy_j(
-        1.0, config.latent_size, config.enc_coeff, config.enc_freq_hz, config.enc_cycles,
-        config.dec_coeff, config.dec_freq_hz, config.dec_cycles))
+    full_scale_energy_j = float(physics.computation_energy_j(1.0, *config.energy_args))
     return physics.optimal_model_scale(config.quality_weight, config.quality_weights, full_scale_energy_j,
                                        config.eta_min)
 
@@ -42,7 +59,7 @@ def normalised_actions(sim: UAVSemComVector, channel: np.ndarray, move_m: np.nda
     parts.append(move)
     actions = {CONTINUOUS_AGENT: np.concatenate(parts, axis=-1).astype(np.float32)}
     if cfg.channel_action == "joint":
-        actions[CHANNEL_AGENT] = np.sum(channel * (cfg.num_channels + 1) ** np.arange(n), axis=-1)
+        actions[CHANNEL_AGENT] = joint_channel_code(channel, cfg.num_channels)
     else:
         actions[CHANNEL_AGENT] = channel.astype(np.int64)
     if sim.layout == "triple":

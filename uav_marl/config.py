@@ -289,6 +289,13 @@ class EnvConfig:
         return self.max_speed_mps * self.slot_s
 
     @property
+    def energy_args(self) -> tuple[float, ...]:
+        """The computing-energy constants of eq. (12) in the order ``physics.computation_energy_j``
+        takes them after eta: (K, epsilon_e, f_e, W_e, epsilon_d, f_d, W_d)."""
+        return (self.latent_size, self.enc_coeff, self.enc_freq_hz, self.enc_cycles, self.dec_coeff,
+                self.dec_freq_hz, self.dec_cycles)
+
+    @property
     def observes_positions(self) -> bool:
         return self.observe_user_positions or self.randomize_users
 

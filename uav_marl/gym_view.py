@@ -38,10 +38,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from uav_marl.actions import box_to_index, joint_channel_code
 from uav_marl.config import EnvConfig
 from uav_marl.env import UAVSemComEnv
 from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT
-from uav_marl.wrappers import box_to_index
 
 GYM_ID = "uav_marl/UAVSemComCentral-v0"
 OBSERVATIONS = ("state", "concat")
@@ -102,7 +102,7 @@ class CentralisedEnv(gym.Env):
         channels = box_to_index(flat[:n], self._channel_bins)
         out: dict[str, Any] = {}
         if isinstance(self.env.action_space(CHANNEL_AGENT), spaces.Discrete):
-            out[CHANNEL_AGENT] = int(np.sum(channels * (self.config.num_channels + 1) ** np.arange(n)))
+            out[CHANNEL_AGENT] = int(joint_channel_code(channels, self.config.num_channels))
         else:
             out[CHANNEL_AGENT] = channels
         start = n

@@ -69,9 +69,7 @@ def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cn
     params[INV_DATA_BITS] = 1.0 / cfg.data_bits
     params[W1:W4 + 1] = cfg.quality_weights
     # eq. (12) is E(eta) = E(1) eta^2.
-    params[ENERGY_AT_FULL_SCALE_J] = physics.computation_energy_j(
-        1.0, cfg.latent_size, cfg.enc_coeff, cfg.enc_freq_hz, cfg.enc_cycles, cfg.dec_coeff, cfg.dec_freq_hz,
-        cfg.dec_cycles)
+    params[ENERGY_AT_FULL_SCALE_J] = physics.computation_energy_j(1.0, *cfg.energy_args)
     params[QUALITY_WEIGHT] = cfg.quality_weight
     params[ENERGY_WEIGHT] = 1.0 - cfg.quality_weight
     params[TIME_REWARD] = -cfg.time_penalty_per_s * cfg.slot_s

@@ -135,8 +135,6 @@ class UAVSemComVector:
         cfg = self.config
         self._n, self._m = cfg.num_users, cfg.num_channels
         self._weights = cfg.quality_weights
-        self._energy_args = (cfg.latent_size, cfg.enc_coeff, cfg.enc_freq_hz, cfg.enc_cycles,
-                             cfg.dec_coeff, cfg.dec_freq_hz, cfg.dec_cycles)
         overhead_cnr = cfg.ref_gain * cfg.uav_height_m ** (-cfg.path_loss_exponent) / cfg.noise_power_w
         low_db, high_db = cfg.cnr_obs_range_db
         # obs = a * 10 log10(Gamma) + b maps [low_db, high_db] relative to the overhead LoS CNR to [-1, 1].
@@ -420,7 +418,7 @@ class UAVSemComVector:
         self.remaining_bits = remaining = remaining - delivered
         eta = decoded["eta"]
         quality = physics.reconstruction_quality(eta, self._weights)
-        energy = physics.computation_energy_j(eta, *self._energy_args)
+        energy = physics.computation_energy_j(eta, *cfg.energy_args)
         per_user_utility = cfg.quality_weight * quality - (1.0 - cfg.quality_weight) * energy
         if cfg.utility_reward == "per_bit":
             utility_weight = delivered * (1.0 / cfg.data_bits)

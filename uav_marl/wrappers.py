@@ -51,17 +51,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-__all__ = ["HomogenizedParallelEnv", "box_to_index", "homogenize", "supersuit_vec_env"]
+from uav_marl.actions import box_to_index, joint_channel_code
 
-
-def box_to_index(x: np.ndarray, n: np.ndarray | int) -> np.ndarray:
-    """Map values in [-1, 1] to integers 0..n-1 by cutting [-1, 1] into n equal bins.
-
-    ``index = min(floor((clip(x, -1, 1) + 1) / 2 * n), n - 1)``; ``n`` broadcasts against ``x``.
-    """
-    n = np.asarray(n, dtype=np.int64)
-    scaled = np.floor((np.clip(np.asarray(x, dtype=np.float64), -1.0, 1.0) + 1.0) * 0.5 * n)
-    return np.minimum(scaled.astype(np.int64), n - 1)
+__all__ = ["HomogenizedParallelEnv", "homogenize", "supersuit_vec_env"]
 
 
 class HomogenizedParallelEnv(BaseParallelWrapper):
@@ -149,9 +141,8 @@ class HomogenizedParallelEnv(BaseParallelWrapper):
         if kind == "multidiscrete":
             return box_to_index(head, arg)
         if kind == "joint":
-            n, base = arg
-            digits = box_to_index(head, base)
-            return np.int64(np.sum(digits * base ** np.arange(n, dtype=np.int64)))
+            _, base = arg
+            return np.int64(joint_channel_code(box_to_index(head, base), base - 1))
         return np.int64(box_to_index(head[0], arg))
 
     def transform_observation(self, agent: Any, observation: np.ndarray) -> np.ndarray:

@@ -75,7 +75,7 @@ def users_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     xs = experiment.settings()
     t_max = experiment.env.max_time_s
     claims = []
-    missing = _missing(runs, experiment, ("hybrid", "ep", "triple"))
+    missing = _missing(runs, experiment, RL_METHODS)
     texts = ("Hybrid Action needs the least mission time at every N",
              "EP matches Hybrid at N = 4-5 and falls behind from N = 6",
              "Triple PPO is worse than Hybrid and reaches T_max at N = 8")
@@ -113,7 +113,7 @@ def users_claims(experiment: Experiment, runs: dict) -> list[Claim]:
 def datasize_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     fig = experiment.spec.figure
     text = "Mission time grows linearly with data size (Hybrid, EP); Triple PPO stays at T_max (N = 8)"
-    missing = _missing(runs, experiment, ("hybrid", "ep", "triple"))
+    missing = _missing(runs, experiment, RL_METHODS)
     if missing:
         return [Claim(fig, text, "not run", f"no runs of {', '.join(missing)}")]
     xs = np.array(experiment.settings(), dtype=float)

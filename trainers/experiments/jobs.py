@@ -127,9 +127,7 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
     elif job.method == "analytic":
         eta = best_model_scale(env)
         row.update(eta=eta, quality=float(physics.reconstruction_quality(eta, env.quality_weights)),
-                   energy_j=float(physics.computation_energy_j(
-                       eta, env.latent_size, env.enc_coeff, env.enc_freq_hz, env.enc_cycles,
-                       env.dec_coeff, env.dec_freq_hz, env.dec_cycles)))
+                   energy_j=float(physics.computation_energy_j(eta, *env.energy_args)))
         row["eval_episodes"] = 0
     else:
         if job.method in RL_METHODS:

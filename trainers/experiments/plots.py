@@ -133,8 +133,7 @@ def _plot_sweep(ax: Any, experiment: Experiment, rows: list[dict[str, Any]],
 def analytic_curve(env: EnvConfig, lambdas: np.ndarray) -> dict[str, np.ndarray]:
     """eta*(lambda) of the per-bit utility and its Q and energy, on a grid of lambda values."""
     eta = np.array([best_model_scale(env.replace(quality_weight=float(lam))) for lam in lambdas])
-    energy = physics.computation_energy_j(eta, env.latent_size, env.enc_coeff, env.enc_freq_hz, env.enc_cycles,
-                                          env.dec_coeff, env.dec_freq_hz, env.dec_cycles)
+    energy = physics.computation_energy_j(eta, *env.energy_args)
     return {"eta": eta, "quality": physics.reconstruction_quality(eta, env.quality_weights), "energy_j": energy}
 
 

@@ -12,11 +12,13 @@ from typing import Any
 from uav_marl.baselines import BASELINES
 from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml, spec, validate
 from uav_marl.configs import CONFIG_DIR
+from uav_marl.vector import LAYOUTS
 
 EXPERIMENT_DIR = CONFIG_DIR / "experiments"
 EXPERIMENTS = ("users", "datasize", "lambda", "training")
 
-RL_METHODS = ("hybrid", "ep", "triple")
+# One learner method per agent layout (the method is trained on the layout of its name).
+RL_METHODS = tuple(LAYOUTS)
 BASELINE_METHODS = tuple(sorted(BASELINES))
 REFERENCE_METHODS = ("lower_bound", "analytic")
 METHODS = RL_METHODS + BASELINE_METHODS + REFERENCE_METHODS
