@@ -42,6 +42,14 @@ def test_readme_defaults_table_matches_envconfig():
         assert rows[name] == str(value), f"README default of {name}: {rows[name]} != {value}"
 
 
+def test_readme_states_the_default_training_budget():
+    from trainers.config import TrainConfig
+
+    stated = re.search(r"The default budget is ([\d,]+) finished episodes", (ROOT / "README.md").read_text())
+    assert stated is not None, "README no longer states the default budget"
+    assert int(stated.group(1).replace(",", "")) == TrainConfig().episodes
+
+
 def test_default_yaml_is_the_envconfig_default():
     assert EnvConfig.from_yaml(CONFIG_DIR / "default.yaml") == EnvConfig()
 
