@@ -439,94 +439,100 @@ class PPOLearner:
         lr = cfg.learning_rate * (1.0 - min(max(progress, 0.0), 1.0)) if cfg.anneal_lr else cfg.learning_rate
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        obs = torch.stack(self._obs)
-        actions = torch.stack(self._actions)
-        logp_old = torch.stack(self._logp)
-        values = torch.stack(self._values)
-        rewards = torch.stack(self._rewards)
-        dones = torch.stack(self._dones)
-        utility = [torch.stack(part) for part in zip(*self._utility, strict=True)] if self.utility_dims else None
-        if utility is not None and utility[0].shape[0] != obs.shape[0]:
-            raise RuntimeError("update: call observe_utility() once per step when utility_dims is set")
-        self._reset_buffer()
-        with torch.no_grad():
-            next_value = self.critic(self._input(next_obs))
-            advantages, returns = compute_gae(rewards, values, dones, next_value, cfg.gamma, cfg.gae_lambda)
-
-        n = obs.shape[0] * obs.shape[1]
-        b_obs = obs.reshape(n, -1)
-        b_actions = actions.reshape(n, *actions.shape[2:])
-        b_logp, b_adv = logp_old.reshape(n, *logp_old.shape[2:]), advantages.reshape(n)
-        b_returns, b_values = returns.reshape(n), values.reshape(n)
-        if utility is not None:
-            # eta changes nothing but this slot's utility, so its advantage is w_n (u_n - V_u,n(s)):
-            # no bootstrapping, and none of the time and failure returns' noise (docs/training.md).
-            b_weight, b_uvalue, b_utility = (part.reshape(n, self.utility_dims) for part in utility)
-            b_uadv = b_weight * (b_utility - b_uvalue)
+        batch = self._flat_rollout(next_obs)
+        n = batch["obs"].shape[0]
         mb_size = n // cfg.num_minibatches
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
-        stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
-                                                          "clip_frac")}
-        if utility is not None:
-            stats.update(utility_policy_loss=[], utility_value_loss=[])
+        stats: dict[str, list[float]] = {}
         for _ in range(cfg.update_epochs):
             order = torch.randperm(n, generator=self.generator)
             for start in range(0, mb_size * cfg.num_minibatches, mb_size):
-                mb = order[start:start + mb_size]
-                dist = self.actor(b_obs[mb])
-                entropy = dist.entropy().mean()
-                if utility is None:
-                    log_ratio = dist.log_prob(b_actions[mb]) - b_logp[mb]
-                else:
-                    dim_ratio = dist.log_prob_dims(b_actions[mb]) - b_logp[mb]
-                    eta_log_ratio = dim_ratio[:, :self.utility_dims]
-                    log_ratio = dim_ratio[:, self.utility_dims:].sum(-1)
-                ratio = log_ratio.exp()
-                total_log_ratio = log_ratio if utility is None else log_ratio + eta_log_ratio.sum(-1)
-                with torch.no_grad():
-                    approx_kl = ((total_log_ratio.exp() - 1.0) - total_log_ratio).mean()
-                    clip_frac = ((total_log_ratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean()
-                adv = b_adv[mb]
-                if cfg.norm_adv and adv.numel() > 1:
-                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                policy_loss = clipped_surrogate(ratio, adv, cfg.clip_coef)
-                value = self.critic(b_obs[mb])
-                if cfg.clip_vloss:
-                    clipped = b_values[mb] + torch.clamp(value - b_values[mb], -cfg.clip_coef, cfg.clip_coef)
-                    value_loss = 0.5 * torch.max((value - b_returns[mb]) ** 2,
-                                                 (clipped - b_returns[mb]) ** 2).mean()
-                else:
-                    value_loss = 0.5 * ((value - b_returns[mb]) ** 2).mean()
-                loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss
-                if utility is not None:
-                    uadv = b_uadv[mb]
-                    if cfg.norm_adv:  # scale only: a zero weight (no data sent) keeps a zero advantage
-                        uadv = uadv / (uadv.pow(2).mean().sqrt() + 1e-8)
-                    utility_policy_loss = clipped_surrogate(eta_log_ratio.exp(), uadv, cfg.clip_coef)
-                    sent = b_weight[mb] > 0.0
-                    residual = (self.utility_critic(b_obs[mb]) - b_utility[mb]) * sent
-                    utility_value_loss = 0.5 * residual.pow(2).sum() / sent.sum().clamp(min=1)
-                    loss = loss + utility_policy_loss + cfg.vf_coef * utility_value_loss
-                    stats["utility_policy_loss"].append(utility_policy_loss.item())
-                    stats["utility_value_loss"].append(utility_value_loss.item())
+                loss, parts = self._minibatch_loss(batch, order[start:start + mb_size])
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 self.optimizer.step()
-                for key, val in (("policy_loss", policy_loss), ("value_loss", value_loss), ("entropy", entropy),
-                                 ("approx_kl", approx_kl), ("clip_frac", clip_frac)):
-                    stats[key].append(val.item())
+                for key, value in parts.items():
+                    stats.setdefault(key, []).append(value.item())
             if cfg.target_kl is not None and stats["approx_kl"][-1] > cfg.target_kl:
                 break
         self.num_updates += 1
-        var_y = float(b_returns.var())
-        explained = math.nan if var_y == 0 else 1.0 - float((b_returns - b_values).var()) / var_y
+        returns, values = batch["returns"], batch["values"]
+        var_y = float(returns.var())
+        explained = math.nan if var_y == 0 else 1.0 - float((returns - values).var()) / var_y
         metrics = {k: float(np.mean(v)) for k, v in stats.items()}
         metrics.update(explained_variance=explained, learning_rate=lr)
         if self.is_box:
             with torch.no_grad():
-                metrics["action_std"] = float(torch.exp(self.actor(b_obs[:256]).log_std).mean())
+                metrics["action_std"] = float(torch.exp(self.actor(batch["obs"][:256]).log_std).mean())
         return metrics
+
+    def _flat_rollout(self, next_obs: np.ndarray) -> dict[str, torch.Tensor]:
+        """The rollout since the last update as flat (T * B, ...) tensors with GAE advantages and
+        returns (and, with ``utility_dims``, the eta advantage w_n (u_n - V_u,n(s))); empties the buffer."""
+        cfg = self.config
+        utility = [torch.stack(part) for part in zip(*self._utility, strict=True)] if self.utility_dims else None
+        if utility is not None and utility[0].shape[0] != len(self._obs):
+            raise RuntimeError("update: call observe_utility() once per step when utility_dims is set")
+        obs, values = torch.stack(self._obs), torch.stack(self._values)
+        with torch.no_grad():
+            next_value = self.critic(self._input(next_obs))
+            advantages, returns = compute_gae(torch.stack(self._rewards), values, torch.stack(self._dones),
+                                              next_value, cfg.gamma, cfg.gae_lambda)
+        n = obs.shape[0] * obs.shape[1]
+        actions, logp_old = torch.stack(self._actions), torch.stack(self._logp)
+        batch = {"obs": obs.reshape(n, -1), "actions": actions.reshape(n, *actions.shape[2:]),
+                 "logp": logp_old.reshape(n, *logp_old.shape[2:]), "advantages": advantages.reshape(n),
+                 "returns": returns.reshape(n), "values": values.reshape(n)}
+        self._reset_buffer()
+        if utility is not None:
+            # eta changes nothing but this slot's utility, so its advantage is w_n (u_n - V_u,n(s)):
+            # no bootstrapping, and none of the time and failure returns' noise (docs/training.md).
+            weight, utility_value, user_utility = (part.reshape(n, self.utility_dims) for part in utility)
+            batch.update(utility_weight=weight, user_utility=user_utility,
+                         utility_advantages=weight * (user_utility - utility_value))
+        return batch
+
+    def _minibatch_loss(self, batch: dict[str, torch.Tensor], mb: torch.Tensor) -> tuple[torch.Tensor,
+                                                                                        dict[str, torch.Tensor]]:
+        """The PPO loss of one minibatch (indices ``mb``) and its parts, for logging."""
+        cfg = self.config
+        obs = batch["obs"][mb]
+        dist = self.actor(obs)
+        entropy = dist.entropy().mean()
+        if self.utility_dims:
+            dim_ratio = dist.log_prob_dims(batch["actions"][mb]) - batch["logp"][mb]
+            eta_log_ratio = dim_ratio[:, :self.utility_dims]
+            log_ratio = dim_ratio[:, self.utility_dims:].sum(-1)
+            total_log_ratio = log_ratio + eta_log_ratio.sum(-1)
+        else:
+            log_ratio = total_log_ratio = dist.log_prob(batch["actions"][mb]) - batch["logp"][mb]
+        with torch.no_grad():
+            approx_kl = ((total_log_ratio.exp() - 1.0) - total_log_ratio).mean()
+            clip_frac = ((total_log_ratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean()
+        adv = batch["advantages"][mb]
+        if cfg.norm_adv and adv.numel() > 1:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        policy_loss = clipped_surrogate(log_ratio.exp(), adv, cfg.clip_coef)
+        value, old_value, target = self.critic(obs), batch["values"][mb], batch["returns"][mb]
+        if cfg.clip_vloss:
+            clipped = old_value + torch.clamp(value - old_value, -cfg.clip_coef, cfg.clip_coef)
+            value_loss = 0.5 * torch.max((value - target) ** 2, (clipped - target) ** 2).mean()
+        else:
+            value_loss = 0.5 * ((value - target) ** 2).mean()
+        loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss
+        parts = {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
+                 "approx_kl": approx_kl, "clip_frac": clip_frac}
+        if self.utility_dims:
+            uadv = batch["utility_advantages"][mb]
+            if cfg.norm_adv:  # scale only: a zero weight (no data sent) keeps a zero advantage
+                uadv = uadv / (uadv.pow(2).mean().sqrt() + 1e-8)
+            parts["utility_policy_loss"] = clipped_surrogate(eta_log_ratio.exp(), uadv, cfg.clip_coef)
+            sent = batch["utility_weight"][mb] > 0.0
+            residual = (self.utility_critic(obs) - batch["user_utility"][mb]) * sent
+            parts["utility_value_loss"] = 0.5 * residual.pow(2).sum() / sent.sum().clamp(min=1)
+            loss = loss + parts["utility_policy_loss"] + cfg.vf_coef * parts["utility_value_loss"]
+        return loss, parts
 
     # Inference -------------------------------------------------------------------------------
     @torch.no_grad()
