@@ -2,7 +2,7 @@
 
     python benchmarks/ablation.py                                   # docs/training.md's table
     python benchmarks/ablation.py --episodes 5000 --seeds 0 1 2 --jobs 2 --out ablation.json
-    python benchmarks/ablation.py --variants base normalize_obs --settings n5 --seeds 0
+    python benchmarks/ablation.py --variants defaults mlp_channel_head --settings n5 --seeds 0
 
 Each (variant, setting, seed) trains once (``benchmarks/learning.py``'s ``run_seed``) and is
 evaluated on episodes 0..99 beside the planner and greedy on the same episodes. Settings: ``n5`` and
@@ -29,12 +29,14 @@ from uav_marl.baselines import greedy  # noqa: E402
 from uav_marl.evaluation import mean_ci95, run_episodes  # noqa: E402
 from uav_marl.planning import Planner  # noqa: E402
 
+# One change at a time from the TrainConfig defaults.
 VARIANTS: dict[str, dict] = {
-    "base": {},
-    "utility_advantage": {"utility_advantage": True},
+    "defaults": {},
+    "mlp_channel_head": {"channel_head": "mlp"},
+    "no_utility_advantage": {"utility_advantage": False},
     "normalize_obs": {"normalize_obs": True},
     "squash_actions": {"squash_actions": True},
-    "potential_shaping": {"potential_shaping": 20.0},
+    "potential_shaping_30": {"potential_shaping": 30.0},
 }
 SETTINGS: dict[str, dict] = {
     "n5": {"num_users": 5},

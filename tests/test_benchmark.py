@@ -32,3 +32,27 @@ def test_env_speed_benchmark_runs(capsys):
     rows = json.loads(capsys.readouterr().out)["scaling"]
     assert len(rows) == len(module.SCALING_USERS) * len(module.SCALING_CHANNELS)
     assert all(row["kernel_us"] > 0 and row["reference_us"] > 0 for row in rows)
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_planner_benchmark_prints_the_paired_table(capsys):
+    assert _load("planner").main(["--users", "4", "--episodes", "3", "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["num_users"] == 4 and row["planner"] < row["greedy"]
+    assert row["bound_these_episodes"] <= row["planner"]
+
+
+def test_learning_benchmark_reports_against_the_planner(capsys):
+    module = _load("learning")
+    assert module.main(["--users", "3", "--steps", "512", "--seeds", "0", "--eval-episodes", "3", "--json",
+                        "--set", "ref_gain_db=-30", "--set", "train.num_envs=8"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (seed,) = report["seeds"]
+    assert seed["ratio_to_planner"] == seed["mission_time_s"] / report["planner_s"]
+    assert 0.0 <= seed["eta_error"] <= 1.0 and set(report["summary"]) >= {"mission_time_s", "eta_error"}
