@@ -167,39 +167,40 @@ def test_python_lists_and_integer_dtypes_are_accepted():
 
 # Configs -------------------------------------------------------------------------------------------
 BAD_VALUES = {
-    # field: (bad values, text of the allowed range that the error must name)
+    # field: (bad values, text of the allowed range that the error must name). The large and tiny
+    # values are those that overflowed or gave NaN before the ranges were finite (issue 13).
     "num_users": ([0, -1, 65, 100], "[1, 64]"),
     "num_channels": ([0, 17], "[1, 16]"),
-    "area_size_m": ([0.0, -5.0, float("inf"), float("nan")], "(0, inf)"),
-    "uav_height_m": ([0.0, -1.0], "(0, inf)"),
-    "max_speed_mps": ([-0.1], "[0, inf)"),
-    "slot_s": ([0.0, -1.0], "(0, inf)"),
-    "max_time_s": ([0.0, float("nan")], "(0, inf)"),
-    "bandwidth_hz": ([0.0, -5e6], "(0, inf)"),
-    "max_power_w": ([0.0], "(0, inf)"),
+    "area_size_m": ([0.0, -5.0, 5e-324, 1e6, float("inf"), float("nan")], "[1, 100000]"),
+    "uav_height_m": ([0.0, -1.0, 0.5, 1e200], "[1, 10000]"),
+    "max_speed_mps": ([-0.1, 1e300], "[0, 1000]"),
+    "slot_s": ([0.0, -1.0, 1e-10], "[0.001, 1000]"),
+    "max_time_s": ([0.0, float("nan"), 1e300], "[0.001, 1e+06]"),
+    "bandwidth_hz": ([0.0, -5e6, 1e300], "[1, 1e+10]"),
+    "max_power_w": ([0.0, 1e300], "[1e-06, 1000]"),
     "ref_gain_db": ([1.0, -201.0, float("nan")], "[-200, 0]"),
     "path_loss_exponent": ([1.9, 6.1], "[2, 6]"),
-    "rician_k": ([-1.0], "[0, inf)"),
-    "noise_power_w": ([0.0, -1e-9], "(0, inf)"),
-    "data_bits": ([0.0, -1.0], "(0, inf)"),
-    "eta_min": ([0.0, 1.5, -0.1], "(0, 1]"),
+    "rician_k": ([-1.0, 1e300], "[0, 1e+06]"),
+    "noise_power_w": ([0.0, -1e-9, 5e-324, 2.0], "[1e-20, 1]"),
+    "data_bits": ([0.0, -1.0, 5e-324, 1e300], "[1, 1e+15]"),
+    "enc_cycles": ([-1.0, 1e300], "[0, 1e+12]"),
+    "enc_coeff": ([-1.0, 1e300], "[0, 1e-20]"),
+    "enc_freq_hz": ([-1.0, 1e300], "[0, 1e+11]"),
+    "eta_min": ([0.0, 1.5, -0.1, 1e-300], "[1e-06, 1]"),
     "quality_weight": ([-0.01, 1.01], "[0, 1]"),
-    "time_penalty_per_s": ([-1.0], "[0, inf)"),
-    "fail_penalty": ([1.0], "(-inf, 0]"),
-    "out_of_area_penalty": ([0.5], "(-inf, 0]"),
-    "latent_size": ([0], "[1, inf)"),
-    "layout_seed": ([-1], "[0, inf)"),
+    "time_penalty_per_s": ([-1.0, 1e300], "[0, 1e+06]"),
+    "fail_penalty": ([1.0, -1e300], "[-1e+09, 0]"),
+    "out_of_area_penalty": ([0.5, -1e300], "[-1e+09, 0]"),
+    "latent_size": ([0, 10**7], "[1, 1000000]"),
+    "layout_seed": ([-1, 2**64], "[0, 9223372036854775807]"),
     "channel_action": (["both", ""], "'multidiscrete', 'joint'"),
     "utility_reward": (["per_step"], "'per_bit', 'per_slot'"),
 }
 
 
-@settings(max_examples=80, deadline=None)
-@given(data=st.data())
-def test_bad_config_values_name_field_and_range(data):
-    name = data.draw(st.sampled_from(sorted(BAD_VALUES)))
-    values, allowed = BAD_VALUES[name]
-    value = data.draw(st.sampled_from(values))
+@pytest.mark.parametrize(("name", "value", "allowed"),
+                         [(name, value, allowed) for name, (values, allowed) in BAD_VALUES.items() for value in values])
+def test_bad_config_values_name_field_and_range(name, value, allowed):
     with pytest.raises(ConfigError) as err:
         EnvConfig(**{name: value})
     message = str(err.value)
@@ -209,7 +210,7 @@ def test_bad_config_values_name_field_and_range(data):
 @settings(max_examples=40, deadline=None)
 @given(name=st.sampled_from(["num_users", "num_channels", "latent_size", "layout_seed"]),
        value=st.one_of(st.sampled_from(["five", "", "5", "1e3"]), st.floats(0.1, 5.9).filter(lambda v: v != int(v)),
-                       st.just(True), st.just([3]), st.just(None)))
+                       st.just(True), st.just([3]), st.just(None), st.sampled_from([float("nan"), float("inf")])))
 def test_wrong_type_for_integer_fields(name, value):
     with pytest.raises(ConfigError, match=f"^{name}: expected an integer"):
         EnvConfig(**{name: value})

@@ -47,8 +47,8 @@ def describe_range(meta: dict) -> str:
         return "any value"
     left = "(" if meta.get("low_open") else "["
     right = ")" if meta.get("high_open") else "]"
-    lo = "-inf" if low is None else f"{low:g}"
-    hi = "inf" if high is None else f"{high:g}"
+    lo = "-inf" if low is None else _bound_text(low)
+    hi = "inf" if high is None else _bound_text(high)
     if low is None:
         left = "("
     if high is None:
@@ -56,9 +56,15 @@ def describe_range(meta: dict) -> str:
     return f"{left}{lo}, {hi}{right}"
 
 
+def _bound_text(bound: float) -> str:
+    """An integer bound exactly (a seed limit of 4294967295, not 4.29497e+09), a float one short."""
+    return str(bound) if isinstance(bound, int) else f"{bound:g}"
+
+
 def _in_range(value: float, meta: dict) -> bool:
+    """Python ints compare exactly, so an int too large for a float is out of range, not an OverflowError."""
     low, high = meta.get("low"), meta.get("high")
-    if not math.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):
         return False
     if low is not None and (value < low or (meta.get("low_open") and value == low)):
         return False
@@ -83,18 +89,20 @@ def _coerce(name: str, value: Any, annotation: Any, meta: dict) -> Any:
     if isinstance(value, (np.integer, np.floating)):
         value = value.item()  # numpy scalars (e.g. from np.arange sweeps) become Python numbers
     if annotation is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+        # is_integer() is False for nan and inf, which int() would turn into a ValueError/OverflowError.
+        integral = isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+        if isinstance(value, bool) or not integral:
             raise ConfigError(f"{name}: expected an integer in {describe_range(meta)}, got {value!r}")
         return int(value)
     if annotation is float:
-        if isinstance(value, str):
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"{name}: expected a number in {describe_range(meta)}, got {value!r}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
             raise ConfigError(f"{name}: expected a number in {describe_range(meta)}, got {value!r}")
-        return float(value)
+        try:
+            return float(value)
+        except ValueError:  # a string that is no number
+            raise ConfigError(f"{name}: expected a number in {describe_range(meta)}, got {value!r}") from None
+        except OverflowError:  # an int beyond the largest float
+            raise ConfigError(f"{name}: {value!r} is out of range; allowed {describe_range(meta)}") from None
     if annotation is str:
         if not isinstance(value, str):
             raise ConfigError(f"{name}: expected a string ({describe_range(meta)}), got {value!r}")
@@ -124,7 +132,7 @@ def _check_value(name: str, value: Any, meta: dict) -> None:
             raise ConfigError(f"{name}: {value!r} is not allowed; expected {describe_range(meta)}")
         return
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        if not _in_range(float(value), meta):
+        if not _in_range(value, meta):
             raise ConfigError(f"{name}: {value!r} is out of range; allowed {describe_range(meta)}")
 
 
@@ -150,22 +158,33 @@ def from_mapping(cls: type[T], mapping: dict | None, **overrides: Any) -> T:
     values = dict(mapping or {})
     values.update(overrides)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
+    unknown = sorted(set(values) - names, key=str)  # a YAML key may be a number
     if unknown:
         raise ConfigError(f"unknown {cls.__name__} key(s): {', '.join(_with_suggestion(k, names) for k in unknown)}; "
                           f"allowed keys: {', '.join(sorted(names))}")
     return cls(**values)
 
 
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """One line for a YAML error (PyYAML's own message spans several, with a source excerpt)."""
+    mark = getattr(err, "problem_mark", None)
+    where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+    problem = getattr(err, "problem", None) or str(err)
+    return " ".join(f"{problem}{where}".split())
+
+
 def load_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping; an empty file is an empty mapping."""
+    """Read a YAML mapping; an empty file is an empty mapping. Python tags are refused (safe_load)."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as err:
         raise ConfigError(f"cannot read config file {path}: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"config file {path} is not UTF-8 text: byte {err.start} is "
+                          f"{err.object[err.start]:#04x}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"config file {path} is not valid YAML: {err}") from None
+        raise ConfigError(f"config file {path} is not valid YAML: {_yaml_problem(err)}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -178,7 +197,10 @@ def parse_set_option(assignment: str) -> tuple[str, Any]:
     if "=" not in assignment:
         raise ConfigError(f"--set expects key=value, got {assignment!r}")
     key, raw = assignment.split("=", 1)
-    return key.strip(), yaml.safe_load(raw)
+    try:
+        return key.strip(), yaml.safe_load(raw)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"--set {key.strip()}: {raw!r} is not a valid YAML value: {_yaml_problem(err)}") from None
 
 
 def as_dict(config: Any) -> dict:
@@ -187,6 +209,14 @@ def as_dict(config: Any) -> dict:
         return [plain(x) for x in v] if isinstance(v, tuple) else v
     return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)}
 
+
+# Smallest argument of Q's logarithm on [eta_min, 1]: above the rounding error of w2/eta + w3 (at most
+# 1e3/1e-6 * 2.2e-16 = 2.2e-7 with the weights' and eta_min's ranges), so Q is finite between the checked ends.
+QUALITY_LOG_ARGUMENT_MIN = 1e-6
+# Largest |Q(eta)|: a quality score (about 0.65..0.9 with the paper's weights), kept at the reward's scale.
+QUALITY_LIMIT = 1e3
+# Narrowest CNR observation window: a narrower one scales dB by more than 2 per dB, toward inf - inf offsets.
+CNR_OBS_SPAN_MIN_DB = 1.0
 
 # Largest joint channel code space: beyond it one sample's float32 logits alone take 8 GiB.
 JOINT_CHANNEL_CODES_MAX = 2**31 - 1
@@ -202,38 +232,42 @@ class EnvConfig:
 
     num_users: int = spec(5, "N, ground users", low=1, high=64)
     num_channels: int = spec(3, "M, orthogonal channels shared by NOMA", low=1, high=16)
-    area_size_m: float = spec(200.0, "L, side of the square area [0, L] x [0, L]", low=0, low_open=True)
-    uav_height_m: float = spec(100.0, "H, fixed UAV altitude", low=0, low_open=True)
+    area_size_m: float = spec(200.0, "L, side of the square area [0, L] x [0, L]", low=1, high=1e5)
+    uav_height_m: float = spec(100.0, "H, fixed UAV altitude (at least d_0 = 1 m)", low=1, high=1e4)
     uav_start_xy_m: tuple[float, float] = spec((0.0, 0.0), "UAV start (base station), inside the area",
-                                               low=0, length=2)
-    max_speed_mps: float = spec(10.0, "V_max, UAV horizontal speed limit", low=0)
-    slot_s: float = spec(1.0, "t_slot, length of one time slot", low=0, low_open=True)
-    max_time_s: float = spec(100.0, "T_max, mission time limit (truncation)", low=0, low_open=True)
-    bandwidth_hz: float = spec(5e6, "B, bandwidth of each channel", low=0, low_open=True)
-    max_power_w: float = spec(5.0, "P_max, user transmit power limit", low=0, low_open=True)
+                                               low=0, high=1e5, length=2)
+    max_speed_mps: float = spec(10.0, "V_max, UAV horizontal speed limit", low=0, high=1e3)
+    slot_s: float = spec(1.0, "t_slot, length of one time slot", low=1e-3, high=1e3)
+    max_time_s: float = spec(100.0, "T_max, mission time limit (truncation; at least one slot)", low=1e-3, high=1e6)
+    bandwidth_hz: float = spec(5e6, "B, bandwidth of each channel", low=1, high=1e10)
+    max_power_w: float = spec(5.0, "P_max, user transmit power limit", low=1e-6, high=1e3)
     ref_gain_db: float = spec(-40.0, "beta_0, channel power gain at d_0 = 1 m", low=-200, high=0)
     path_loss_exponent: float = spec(2.0, "alpha, path-loss exponent (paper: 2..6)", low=2, high=6)
-    rician_k: float = spec(10.0, "K, Rician factor (linear)", low=0)
-    noise_power_w: float = spec(5e-8, "sigma^2, total noise power per channel", low=0, low_open=True)
-    data_bits: float = spec(100e6, "U, data each user must upload", low=0, low_open=True)
+    rician_k: float = spec(10.0, "K, Rician factor (linear)", low=0, high=1e6)
+    noise_power_w: float = spec(5e-8, "sigma^2, total noise power per channel", low=1e-20, high=1)
+    data_bits: float = spec(100e6, "U, data each user must upload", low=1, high=1e15)
     quality_weights: tuple[float, float, float, float] = spec(
-        (-0.0815, 10.7192, -0.7957, 1.0918), "omega_1..omega_4 of Q(eta), eq. (2)", length=4)
-    enc_cycles: float = spec(0.65e6, "W_e, encoder workload in CPU cycles", low=0)
-    dec_cycles: float = spec(3.25e6, "W_d, decoder workload in CPU cycles", low=0)
-    enc_coeff: float = spec(1e-26, "epsilon_e, encoder energy coefficient (J/(cycle Hz^2))", low=0)
-    dec_coeff: float = spec(1e-26, "epsilon_d, decoder energy coefficient (J/(cycle Hz^2))", low=0)
-    latent_size: int = spec(512, "K (script), size of the latent space", low=1)
-    enc_freq_hz: float = spec(1e8, "f_e, encoder computing frequency", low=0)
-    dec_freq_hz: float = spec(1e8, "f_d, decoder computing frequency", low=0)
+        (-0.0815, 10.7192, -0.7957, 1.0918),
+        "omega_1..omega_4 of Q(eta), eq. (2); Q must be finite, |Q| <= 1000, on [eta_min, 1]",
+        low=-1e3, high=1e3, length=4)
+    enc_cycles: float = spec(0.65e6, "W_e, encoder workload in CPU cycles", low=0, high=1e12)
+    dec_cycles: float = spec(3.25e6, "W_d, decoder workload in CPU cycles", low=0, high=1e12)
+    enc_coeff: float = spec(1e-26, "epsilon_e, encoder energy coefficient (J/(cycle Hz^2))", low=0, high=1e-20)
+    dec_coeff: float = spec(1e-26, "epsilon_d, decoder energy coefficient (J/(cycle Hz^2))", low=0, high=1e-20)
+    latent_size: int = spec(512, "K (script), size of the latent space", low=1, high=10**6)
+    enc_freq_hz: float = spec(1e8, "f_e, encoder computing frequency", low=0, high=1e11)
+    dec_freq_hz: float = spec(1e8, "f_d, decoder computing frequency", low=0, high=1e11)
     eta_min: float = spec(0.05, "smallest model scale the action maps to (eta in [eta_min, 1])",
-                          low=0, high=1, low_open=True)
+                          low=1e-6, high=1)
     quality_weight: float = spec(0.5, "lambda, importance of Q against energy, eq. (11)", low=0, high=1)
-    time_penalty_per_s: float = spec(1.0, "r_time per second of mission", low=0)
-    fail_penalty: float = spec(-100.0, "r_fail when T_max is reached with data left, eq. (16)", high=0)
-    out_of_area_penalty: float = spec(-10.0, "r_penalty when a move would leave the area, eq. (19)", high=0)
-    layout_seed: int = spec(0, "seed of the fixed user layout (when user_positions_m is not given)", low=0)
+    time_penalty_per_s: float = spec(1.0, "r_time per second of mission", low=0, high=1e6)
+    fail_penalty: float = spec(-100.0, "r_fail when T_max is reached with data left, eq. (16)", low=-1e9, high=0)
+    out_of_area_penalty: float = spec(-10.0, "r_penalty when a move would leave the area, eq. (19)", low=-1e9, high=0)
+    layout_seed: int = spec(0, "seed of the fixed user layout (when user_positions_m is not given)", low=0,
+                           high=2**63 - 1)
     user_positions_m: tuple[tuple[float, float], ...] | None = spec(
-        None, "explicit user positions [[x, y], ...] inside the area; None draws them from layout_seed")
+        None, "explicit user positions [[x, y], ...] inside the area; None draws them from layout_seed",
+        low=0, high=1e5)
     randomize_users: bool = spec(False, "re-draw user positions at every reset (adds them to observations)")
     observe_user_positions: bool = spec(False, "add user positions x/L, y/L to the continuous observations")
     observe_time: bool = spec(False, "add elapsed time t/T_max to every observation")
@@ -242,7 +276,8 @@ class EnvConfig:
     utility_reward: str = spec("per_bit", "r_u form: 'per_bit' (sums to U-hat) or 'per_slot' (literal eq. 14)",
                                choices=("per_bit", "per_slot"))
     cnr_obs_range_db: tuple[float, float] = spec((-40.0, 10.0), "CNR relative to the overhead LoS "
-                                                 "CNR, in dB, that maps to observation [-1, 1]", length=2)
+                                                 "CNR, in dB, that maps to observation [-1, 1] (high - low >= 1 dB)",
+                                                 low=-300, high=300, length=2)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -259,9 +294,14 @@ class EnvConfig:
                                       f"[0, {L:g}] x [0, {L:g}]")
             if self.randomize_users:
                 raise ConfigError("randomize_users: cannot be true when user_positions_m is given")
+        if self.max_time_s < self.slot_s:
+            raise ConfigError(f"max_time_s: {self.max_time_s:g} is shorter than one slot (slot_s = {self.slot_s:g}); "
+                              f"an episode needs max_time_s >= slot_s")
         low_db, high_db = self.cnr_obs_range_db
-        if not low_db < high_db:
-            raise ConfigError(f"cnr_obs_range_db: low {low_db:g} must be below high {high_db:g}")
+        if not high_db - low_db >= CNR_OBS_SPAN_MIN_DB:
+            raise ConfigError(f"cnr_obs_range_db: low {low_db:g} must be at least {CNR_OBS_SPAN_MIN_DB:g} dB "
+                              f"below high {high_db:g}")
+        self._check_quality_curve()
         codes = (self.num_channels + 1) ** self.num_users
         if self.channel_action == "joint" and codes > JOINT_CHANNEL_CODES_MAX:
             beyond_int64 = ", more codes than int64 can number" if codes > np.iinfo(np.int64).max else ""
@@ -271,6 +311,21 @@ class EnvConfig:
                 f"a Categorical over more than 2^31 - 1 codes does not fit in memory (8 GiB of float32 logits "
                 f"per sample). Use channel_action='multidiscrete', the factorised form "
                 f"MultiDiscrete([{self.num_channels + 1}] * {self.num_users}): one channel choice per user")
+
+    def _check_quality_curve(self) -> None:
+        """Q(eta) = w1 ln(w2/eta + w3) + w4 finite and bounded on [eta_min, 1]. The log's argument is
+        monotone in eta, so Q is too and both are checked at the two ends of the interval."""
+        w1, w2, w3, w4 = self.quality_weights
+        for eta in (self.eta_min, 1.0):
+            argument = w2 / eta + w3
+            if not argument >= QUALITY_LOG_ARGUMENT_MIN:
+                raise ConfigError(f"quality_weights: w2/eta + w3 = {argument:g} at eta = {eta:g}; Q(eta) = "
+                                  f"w1 ln(w2/eta + w3) + w4 needs w2/eta + w3 >= {QUALITY_LOG_ARGUMENT_MIN:g} "
+                                  f"for every eta in [eta_min, 1] = [{self.eta_min:g}, 1]")
+            quality = w1 * math.log(argument) + w4
+            if not abs(quality) <= QUALITY_LIMIT:
+                raise ConfigError(f"quality_weights: Q({eta:g}) = {quality:g}; Q must lie in "
+                                  f"[-{QUALITY_LIMIT:g}, {QUALITY_LIMIT:g}] for every eta in [eta_min, 1]")
 
     # Derived constants -------------------------------------------------------------------------
     @property
