@@ -96,7 +96,11 @@ def test_configs_from_the_declared_ranges_are_refused_or_step_finite(overrides, 
         config = EnvConfig(**overrides)
     except ConfigError:
         return
-    sim = UAVSemComVector(2, layout, config, engine=engine)
+    with np.errstate(over="raise", divide="raise", invalid="raise"):  # an overflow is a failure, not a warning
+        _step_and_check_finite(UAVSemComVector(2, layout, config, engine=engine))
+
+
+def _step_and_check_finite(sim: UAVSemComVector) -> None:
     random_policy = make_random(0)
     obs, _ = sim.reset(seed=0)
     for step in range(4):
@@ -108,4 +112,4 @@ def test_configs_from_the_declared_ranges_are_refused_or_step_finite(overrides, 
                   **{key: value for key, value in info.items() if key != "final_obs"}, "state": sim.state()}
         for name, value in arrays.items():
             value = np.asarray(value)
-            assert value.dtype.kind not in "fc" or np.isfinite(value).all(), (name, config)
+            assert value.dtype.kind not in "fc" or np.isfinite(value).all(), (name, sim.config)

@@ -50,8 +50,12 @@ def normalised_actions(sim: UAVSemComVector, channel: np.ndarray, move_m: np.nda
     (P_max when None; ignored by the 'ep' layout, which transmits at P_max)."""
     cfg = sim.config
     b, n = sim.num_envs, cfg.num_users
-    eta_action = 2.0 * (best_model_scale(cfg) - cfg.eta_min) / (1.0 - cfg.eta_min) - 1.0
-    move = np.clip(move_m / cfg.max_move_m, -1.0, 1.0) if cfg.max_move_m > 0 else np.zeros_like(move_m)
+    eta_span = 1.0 - cfg.eta_min
+    # eta_min = 1 leaves one model scale: every eta action maps to it.
+    eta_action = 2.0 * (best_model_scale(cfg) - cfg.eta_min) / eta_span - 1.0 if eta_span > 0 else 0.0
+    # Clipped before the division, which a tiny max_move_m would otherwise overflow.
+    move = (np.clip(move_m, -cfg.max_move_m, cfg.max_move_m) / cfg.max_move_m if cfg.max_move_m > 0
+            else np.zeros_like(move_m))
     power_action = np.ones((b, n)) if power_w is None else 2.0 * np.asarray(power_w) / cfg.max_power_w - 1.0
     parts = [np.full((b, n), eta_action)]
     if sim.layout == "hybrid":
