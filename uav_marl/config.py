@@ -243,7 +243,7 @@ class EnvConfig:
     max_power_w: float = spec(5.0, "P_max, user transmit power limit", low=1e-6, high=1e3)
     ref_gain_db: float = spec(-40.0, "beta_0, channel power gain at d_0 = 1 m", low=-200, high=0)
     path_loss_exponent: float = spec(2.0, "alpha, path-loss exponent (paper: 2..6)", low=2, high=6)
-    rician_k: float = spec(10.0, "K, Rician factor (linear)", low=0, high=1e6)
+    rician_k: float = spec(10.0, "K, Rician factor (linear)", low=0, high=1e12)
     noise_power_w: float = spec(5e-8, "sigma^2, total noise power per channel", low=1e-20, high=1)
     data_bits: float = spec(100e6, "U, data each user must upload", low=1, high=1e15)
     quality_weights: tuple[float, float, float, float] = spec(
