@@ -6,6 +6,8 @@ docs/reliability.md lists what the package promises and which test here shows ea
 from __future__ import annotations
 
 import dataclasses
+import re
+import tracemalloc
 import typing
 
 import numpy as np
@@ -13,9 +15,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import uav_marl
 from trainers.cli import main as cli_main
-from uav_marl import CHANNEL_AGENT, ConfigError, EnvConfig, UAVSemComVector
-from uav_marl.baselines import greedy, make_random
+from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, ConfigError, EnvConfig, UAVSemComVector
+from uav_marl.baselines import greedy, hover, make_random
+from uav_marl.evaluation import evaluate, run_episodes
 
 
 # Configs that pass validation cannot produce NaN, inf or overflow -----------------------------------
@@ -113,3 +117,121 @@ def _step_and_check_finite(sim: UAVSemComVector) -> None:
         for name, value in arrays.items():
             value = np.asarray(value)
             assert value.dtype.kind not in "fc" or np.isfinite(value).all(), (name, sim.config)
+
+
+# Evaluation in bounded chunks; paths checked before it runs ----------------------------------------
+def _evaluation_peak_bytes(episodes: int, chunk_episodes: int) -> int:
+    config = EnvConfig(num_users=2, max_time_s=3.0)
+    tracemalloc.start()
+    try:
+        evaluate(hover, config, "hybrid", episodes, 0, references={"greedy": greedy}, chunk_episodes=chunk_episodes)
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_evaluation_memory_is_flat_in_the_number_of_episodes():
+    _evaluation_peak_bytes(8, 8)  # first calls allocate caches
+    base = _evaluation_peak_bytes(8, 8)
+    chunked_growth = _evaluation_peak_bytes(64, 8) - base
+    one_batch_growth = _evaluation_peak_bytes(64, 64) - base  # what 8x the episodes cost in one batch
+    assert chunked_growth < one_batch_growth / 10, (chunked_growth, one_batch_growth)
+
+
+def test_chunked_evaluation_is_the_one_batch_evaluation():
+    config = EnvConfig(num_users=2, max_time_s=30.0, data_bits=30e6)  # missions of about 10 s, not all equal
+    references = {"hover": hover}
+    one_batch = evaluate(greedy, config, "hybrid", 39, 4, references, chunk_episodes=39)
+    chunked = evaluate(greedy, config, "hybrid", 39, 4, references, chunk_episodes=8)  # 4 chunks of 8, one of 7
+    assert _close(chunked, one_batch), (chunked, one_batch)
+    runs = run_episodes(greedy, config, "hybrid", 39, 4)["mission_time_s"]
+    assert chunked["policy"]["mission_time_s"]["median"] == np.median(runs)
+    even = evaluate(greedy, config, "hybrid", 38, 4, references, chunk_episodes=8)
+    assert even["policy"]["mission_time_s"]["median"] == np.median(runs[:38])
+
+
+def _close(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return all(_close(x, y) for x, y in zip(a, b, strict=True))
+    return a == pytest.approx(b, rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--output", "{tmp}"], "--output: {tmp} is a directory"),
+    (["--output", "{tmp}/file.txt/evaluation.json"], "cannot be created: {tmp}/file.txt is a file, not a folder"),
+    (["--render", "{tmp}/file.txt/episode.png"], "cannot be created: {tmp}/file.txt is a file, not a folder"),
+    (["--render", "{tmp}/episode.xyz"], "--render: {tmp}/episode.xyz needs one of the suffixes"),
+    (["--output", "{tmp}/e.png", "--render", "{tmp}/e.png"], "is also the --output JSON file"),
+])
+def test_evaluate_checks_its_output_paths_before_loading_or_evaluating(flags, message, tmp_path, capsys):
+    (tmp_path / "file.txt").write_text("not a folder")
+    flags = [flag.format(tmp=tmp_path) for flag in flags]
+    with pytest.raises(SystemExit) as exit_info:  # the run directory does not exist: it is never opened
+        cli_main(["evaluate", str(tmp_path / "no-such-run"), *flags])
+    assert exit_info.value.code == 2
+    assert message.format(tmp=tmp_path) in capsys.readouterr().err
+
+
+# Bad calls to the env get its usual clear errors ---------------------------------------------------
+def _stepped_env(**config):
+    env = uav_marl.parallel_env(**config)
+    env.reset(seed=0)
+    return env
+
+
+def _step_with(env, agent, action):
+    actions = {a: env.action_space(a).sample() for a in env.agents}
+    actions[agent] = action
+    env.step(actions)
+
+
+@pytest.mark.parametrize(("call", "error", "message"), [
+    (lambda: _step_with(_stepped_env(), CHANNEL_AGENT, np.array([1e30, 0, 0, 0, 0])), ValueError,
+     "channel_agent: action index 0 is 1e+30; allowed channels are 0..3"),
+    (lambda: _step_with(_stepped_env(), CHANNEL_AGENT, np.array([2**64 - 1, 0, 0, 0, 0], dtype=np.uint64)),
+     ValueError, "channel_agent: action index 0 is 1.84467e+19"),
+    (lambda: _step_with(_stepped_env(channel_action="joint"), CHANNEL_AGENT, 1e30), ValueError,
+     "channel_agent: joint channel code must lie in [0, 1023]"),
+    (lambda: _step_with(_stepped_env(), CHANNEL_AGENT, [[1, 2], [3]]), ValueError,
+     "channel_agent: action is a ragged sequence; expected an array of shape (5,)"),
+    (lambda: _step_with(_stepped_env(), CONTINUOUS_AGENT, [0.0] * 11 + [[0.0, 1.0]]), ValueError,
+     "continuous_agent: action is a ragged sequence"),
+    (lambda: _step_with(_stepped_env(), CONTINUOUS_AGENT, None), ValueError, "continuous_agent: action is None"),
+    (lambda: _stepped_env().step(None), ValueError, "actions: expected a mapping of agent name to action"),
+    (lambda: uav_marl.parallel_env().reset(seed=1.5), ValueError, "seed: expected a non-negative integer"),
+    (lambda: UAVSemComVector(2).reset(seed=[0, 1.5]), ValueError, "seed: expected a non-negative integer"),
+    (lambda: UAVSemComVector(2.7), ValueError, "num_envs: expected an integer in [1, inf), got 2.7"),
+    (lambda: UAVSemComVector(True), ValueError, "num_envs: expected an integer in [1, inf), got True"),
+    (lambda: UAVSemComVector(config=dict), TypeError, "config: expected an EnvConfig, a mapping of its fields"),
+    (lambda: UAVSemComVector(config={"num_users": 99}), ConfigError, "num_users: 99 is out of range"),
+    (lambda: uav_marl.parallel_env().state(), RuntimeError, "call reset() before state()"),
+    (lambda: UAVSemComVector(2).state(), RuntimeError, "call reset() before state()"),
+    (lambda: uav_marl.parallel_env(render_mode="ansi").render(), RuntimeError, "call reset() before render()"),
+])
+def test_bad_env_calls_raise_the_envs_clear_errors(call, error, message):
+    with pytest.raises(error) as err:
+        call()
+    assert message in str(err.value), str(err.value)
+
+
+def test_a_mapping_config_and_numpy_integers_are_accepted():
+    sim = UAVSemComVector(np.int64(2), config={"num_users": 3})
+    sim.reset(seed=np.int64(4))
+    assert sim.config == EnvConfig(num_users=3) and sim.state().shape[0] == 2
+
+
+def test_steps_per_second_after_resume_counts_this_calls_steps(tmp_path, capsys):
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+
+    train(TrainConfig(num_envs=2, rollout_steps=4, steps=8, episodes=None, hidden_sizes=(8,)),
+          EnvConfig(ref_gain_db=-30.0), out_dir=tmp_path)
+    assert cli_main(["train", "--resume", "--out", str(tmp_path), "--steps", "24", "--quiet"]) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    found = re.search(r", (\d+) env steps \(from step 8 to 24\) in ([\d.]+) s \((\d+) steps/s\)", line)
+    assert found, line
+    steps, wall, rate = int(found[1]), float(found[2]), int(found[3])
+    assert steps == 16
+    assert steps / (wall + 0.05) - 1 <= rate <= steps / max(wall - 0.05, 1e-9) + 1  # wall is printed to 0.1 s

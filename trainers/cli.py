@@ -13,6 +13,7 @@ import dataclasses
 import difflib
 import importlib.util
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -34,7 +35,7 @@ from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint, re
 from uav_marl import __version__
 from uav_marl.cli import baseline_main
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml
-from uav_marl.evaluation import format_references, format_summary, paired_references, run_episodes, summarise
+from uav_marl.evaluation import evaluate, format_references, format_summary
 from uav_marl.vector import LAYOUTS
 
 # ---------------------------------------------------------------------------------------------
@@ -213,8 +214,10 @@ def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
     success = result.history["success"][-100:]
     recent = (f"last {times.size} episodes: mission time {times.mean():.2f} s, success {success.mean():.0%}"
               if times.size else "no episode finished")
+    steps = result.global_step - result.start_step  # this call's steps over this call's time, also after --resume
+    resumed = f" (from step {result.start_step} to {result.global_step})" if result.start_step else ""
     print(f"trained {train_config.layout}: {len(result.history['mission_time_s'])} episodes, "
-          f"{result.global_step} env steps in {wall:.1f} s ({result.global_step / max(wall, 1e-9):.0f} steps/s); "
+          f"{steps} env steps{resumed} in {wall:.1f} s ({steps / max(wall, 1e-9):.0f} steps/s); "
           f"{recent}\nrun directory: {out}  (uav-marl evaluate {out})")
     return 0
 
@@ -287,6 +290,27 @@ def render_episode(policy: Any, env_config: EnvConfig, layout: str, seed: int, p
     matplotlib.image.imsave(path, image)
 
 
+def unwritable_file_reason(path: Path) -> str | None:
+    """Why ``path`` cannot be written as a new or replaced file (its missing folders made), or None."""
+    if path.is_dir():
+        return "is a directory"
+    folder = next(p for p in (path.parent, *path.parent.parents) if p.exists())
+    if not folder.is_dir():
+        return f"cannot be created: {folder} is a file, not a folder"
+    if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        return "is not writable"
+    return None
+
+
+def check_image_format(parser: argparse.ArgumentParser, path: str) -> None:
+    """parser.error unless matplotlib can write an image named ``path`` (by its suffix)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    formats = FigureCanvasAgg.get_supported_filetypes()
+    if Path(path).suffix.lstrip(".").lower() not in formats:
+        parser.error(f"--render: {path} needs one of the suffixes {', '.join('.' + f for f in sorted(formats))}")
+
+
 def evaluate_main(argv: Sequence[str]) -> int:
     parser = evaluate_parser()
     args = parser.parse_args(argv)
@@ -294,15 +318,23 @@ def evaluate_main(argv: Sequence[str]) -> int:
         parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
     target = Path(args.path)
     output = Path(args.output) if args.output else (target if target.is_dir() else target.parent) / "evaluation.json"
+    # Checked before the evaluation, which can take long, rather than when its results are written.
+    for flag, path in (("--output", output), ("--render", Path(args.render) if args.render else None)):
+        problem = path is not None and unwritable_file_reason(path)
+        if problem:
+            parser.error(f"{flag}: {path} {problem}")
     if output.exists() and not args.overwrite:
         parser.error(f"{output} exists (an earlier evaluation); pass --overwrite to replace it or --output FILE.json")
+    if args.render and Path(args.render).resolve() == output.resolve():
+        parser.error(f"--render: {args.render} is also the --output JSON file")
+    if args.render:
+        check_image_format(parser, args.render)
     policy, env_config, layout, kind = load_policy(args.path, args.deterministic, args.seed)
-    trained = run_episodes(policy, env_config, layout, args.episodes, args.seed)
-    references = paired_references(trained, env_config, layout, args.episodes, args.seed)
+    references = evaluate(policy, env_config, layout, args.episodes, args.seed)
     report = {
         "path": str(args.path), "backend": kind, "layout": layout, "episodes": args.episodes, "seed": args.seed,
-        "deterministic": bool(args.deterministic), "policy": summarise(trained), **references["references"],
-        **{key: value for key, value in references.items() if key != "references"},
+        "deterministic": bool(args.deterministic), "policy": references["policy"], **references["references"],
+        **{key: value for key, value in references.items() if key not in ("policy", "references")},
         "env_config": as_dict(env_config),
     }
     output.parent.mkdir(parents=True, exist_ok=True)

@@ -147,6 +147,7 @@ class TrainResult:
     wall_time_s: float
     out_dir: Path | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    start_step: int = 0  # global_step when this call began: the resumed step, or 0
 
     def policy(self, deterministic: bool = True, seed: int = 0) -> Policy:
         return make_policy(self.learners, deterministic, seed)
@@ -255,6 +256,7 @@ class TrainingRun:
         resumed_rows = (len(self.state.updates), self.state.episodes) if checkpoint is not None else None
         self.logger = RunLogger(out, self.agents, resumed_rows, self.state.global_step)
         self.started = time.perf_counter()
+        self.start_step = self.state.global_step
 
     def _restore(self, checkpoint: dict[str, Any]) -> RunState:
         try:
@@ -331,7 +333,7 @@ class TrainingRun:
                                  (np.int64 if k in ("episode", "global_step") else np.float64))
                    for k, v in self.state.history.items()}
         return TrainResult(self.learners, self.cfg, self.env_config, history, self.state.updates,
-                           self.state.global_step, self.wall_time_s(), self.out)
+                           self.state.global_step, self.wall_time_s(), self.out, start_step=self.start_step)
 
 
 def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_dir: str | Path | None = None,

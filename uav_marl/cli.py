@@ -9,8 +9,8 @@ from collections.abc import Sequence
 
 from uav_marl.baselines import BASELINES
 from uav_marl.config import EnvConfig, from_mapping, load_yaml, parse_set_option
-from uav_marl.evaluation import format_summary, run_episodes, summarise
-from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, Planner, PlannerConfig, episode_lower_bounds_for
+from uav_marl.evaluation import evaluate, format_summary
+from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, Planner, PlannerConfig
 from uav_marl.vector import LAYOUTS
 
 
@@ -50,8 +50,8 @@ def baseline_main(argv: Sequence[str]) -> int:
         policy = Planner(PlannerConfig(**options)) if options else BASELINES[args.name](args.seed)
     except ValueError as err:
         parser.error(str(err))
-    summary = summarise(run_episodes(policy, config, args.layout, args.episodes, args.seed))
-    summary["lower_bound_s"] = float(episode_lower_bounds_for(config, args.episodes, args.seed).mean())
+    report = evaluate(policy, config, args.layout, args.episodes, args.seed, references={})
+    summary = {**report["policy"], "lower_bound_s": report["lower_bound_s"]}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -182,6 +182,7 @@ class UAVSemComEnv(ParallelEnv):
     def render(self) -> np.ndarray | str | None:
         if self.render_mode is None:
             return None
+        self.core.require_started("render")
         snapshot = rendering.Snapshot.from_core(self.core, 0, self._trail, self._last_info)
         if self.render_mode == "ansi":
             return rendering.ansi_table(snapshot)

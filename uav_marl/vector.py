@@ -25,7 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from uav_marl import kernel, physics
-from uav_marl.config import EnvConfig
+from uav_marl.config import EnvConfig, from_mapping
 
 CHANNEL_AGENT = "channel_agent"
 CONTINUOUS_AGENT = "continuous_agent"
@@ -49,6 +49,11 @@ POWER_SOURCES = {"hybrid": kernel.POWER_FROM_CONTINUOUS, "ep": kernel.POWER_AT_M
 def fading_block_slots(num_users: int, num_channels: int) -> int:
     """Slots of fading drawn at once per copy (at least 1)."""
     return max(1, min(128, FADING_BLOCK_VALUES // (num_users * num_channels)))
+
+
+def _is_integer(value: Any) -> bool:
+    """A Python or numpy integer (not a bool, not a float with an integral value)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def check_layout(layout: str) -> str:
@@ -119,13 +124,18 @@ class UAVSemComVector:
         engine: 'kernel' (compiled, the default) or 'reference' (numpy, uav_marl.physics).
     """
 
-    def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | None = None,
+    def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | Mapping | None = None,
                  autoreset: bool = True, engine: str = "kernel") -> None:
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs: {num_envs} is out of range; allowed [1, inf)")
+        if not _is_integer(num_envs) or num_envs < 1:
+            raise ValueError(f"num_envs: expected an integer in [1, inf), got {num_envs!r}")
         if engine not in ENGINES:
             raise ValueError(f"engine: {engine!r} is not allowed; expected one of {', '.join(ENGINES)}")
         self.engine = engine
+        if isinstance(config, Mapping):  # as the ParallelEnv takes it: EnvConfig fields, validated
+            config = from_mapping(EnvConfig, config)
+        elif config is not None and not isinstance(config, EnvConfig):
+            raise TypeError(f"config: expected an EnvConfig, a mapping of its fields or None, got "
+                            f"{type(config).__name__}")
         self.config = config if config is not None else EnvConfig()
         self.layout = check_layout(layout)
         self.num_envs = int(num_envs)
@@ -180,12 +190,21 @@ class UAVSemComVector:
         self._needs_reset = False
         return self._start_copies(self._all), {}
 
+    def require_started(self, call: str) -> None:
+        """RuntimeError unless an episode was started (reset or set_state): before, the state is zeros."""
+        if not self._rngs:
+            raise RuntimeError(f"call reset() before {call}()")
+
     def _seed(self, seed: int | Sequence[int] | None) -> None:
         if seed is None:
             root = np.random.SeedSequence()
             self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
         else:
-            seeds = [int(seed) + i for i in range(self.num_envs)] if np.isscalar(seed) else list(seed)
+            given = [seed] if np.isscalar(seed) else list(seed)
+            if not all(_is_integer(s) and s >= 0 for s in given):
+                raise ValueError(f"seed: expected a non-negative integer (or a sequence of {self.num_envs}, one per "
+                                 f"copy), got {seed!r}")
+            seeds = [seed + i for i in range(self.num_envs)] if np.isscalar(seed) else given
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: expected {self.num_envs} seeds (num_envs), got {len(seeds)}")
             self._rngs = [np.random.default_rng(s) for s in seeds]
@@ -283,7 +302,13 @@ class UAVSemComVector:
         return {"channel": channel, "eta": eta, "power_w": power, "move_m": move}
 
     def _batched(self, agent: str, action: Any, single_shape: tuple[int, ...]) -> np.ndarray:
-        arr = np.asarray(action)
+        if action is None:
+            raise ValueError(f"{agent}: action is None; expected an array of shape {single_shape} per copy")
+        try:
+            arr = np.asarray(action)
+        except ValueError:  # nested sequences of unequal lengths
+            raise ValueError(f"{agent}: action is a ragged sequence; expected an array of shape {single_shape} "
+                             f"per copy") from None
         if arr.shape == single_shape and self.num_envs == 1:
             arr = arr[None]
         if arr.shape != (self.num_envs, *single_shape):
@@ -316,18 +341,18 @@ class UAVSemComVector:
             where = np.argwhere(arr != np.round(arr))[0]
             raise ValueError(f"{CHANNEL_AGENT}: action index {tuple(int(i) for i in where[1:])} is "
                              f"{arr[tuple(where)]}; channel actions must be integers")
-        arr = arr.astype(np.int64)
+        # Ranges are checked before the cast to int64, which would wrap 1e30 or a large uint64.
         if isinstance(space, spaces.Discrete):
             if np.any((arr < 0) | (arr >= space.n)):
                 raise ValueError(f"{CHANNEL_AGENT}: joint channel code must lie in [0, {space.n - 1}]")
             # Code = sum_n I_n (M+1)^(n-1): user 1 is the least significant digit.
-            return (arr[:, None] // (m + 1) ** np.arange(n)) % (m + 1)
+            return (arr.astype(np.int64)[:, None] // (m + 1) ** np.arange(n)) % (m + 1)
         bad = (arr < 0) | (arr > m)
         if bad.any():
             where = np.argwhere(bad)[0]
-            raise ValueError(f"{CHANNEL_AGENT}: action index {int(where[1])} is {int(arr[tuple(where)])}; "
+            raise ValueError(f"{CHANNEL_AGENT}: action index {int(where[1])} is {arr[tuple(where)].item():g}; "
                              f"allowed channels are 0..{m} (0 = not scheduled)")
-        return arr
+        return arr.astype(np.int64)
 
     # Dynamics ----------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray],
@@ -341,6 +366,8 @@ class UAVSemComVector:
         """
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions: expected a mapping of agent name to action, got {type(actions).__name__}")
         slot_cnr = self.cnr
         advance = self._advance_compiled if self.engine == "kernel" else self._advance_reference
         (channel, power_w, eta, rate, delivered, remaining, quality, energy, user_utility, utility_weight, uav_xy_m,
@@ -472,6 +499,7 @@ class UAVSemComVector:
 
     def state(self) -> np.ndarray:
         """(B, state_dim) global state: remaining data, CNR, UAV and user positions, elapsed time."""
+        self.require_started("state")
         residual, cnr_obs, uav, users, time = self._features()
         return np.concatenate([residual, cnr_obs, uav, users, time], axis=-1).astype(np.float32)
 
