@@ -9,15 +9,17 @@ user positions), which a learner only sees through its observations. Each slot i
    M^N_active <= ``enumeration_limit`` (all assignments scored in one vectorised call), and above
    that by greedy insertion followed by local search over single-user moves and pairwise swaps;
 2. **sets powers and the SIC order**: every user at P_max (the sum rate of a NOMA channel,
-   B log2(1 + sum p Gamma), only grows with power), and where the layout lets it choose powers
-   (``hybrid``, ``triple``), each user's power is nudged below P_max by a relative 1e-4 per rank so
-   that the users with the most data left are decoded last, free of interference (eq. 8 decodes in
-   descending transmit power). In ``ep`` the order follows received power;
-3. **moves the UAV** toward a target: the data-weighted centroid of unfinished users (greedy's) or
-   the point that maximises the slot's weighted throughput (:data:`TRAJECTORIES`).
+   B log2(1 + sum p Gamma), only grows with power), so eq. (8) decodes by received power; with
+   ``sic_order='weight'``, in the layouts that choose powers (``hybrid``, ``triple``), each power is
+   nudged below P_max by a relative 1e-4 per rank so that the users with the most data left are
+   decoded last, free of interference (eq. 8 decodes in descending transmit power);
+3. **moves the UAV** (:data:`TRAJECTORIES`): toward the data-weighted centroid of unfinished users
+   (greedy's flight, the default), toward the point that maximises the slot's weighted throughput,
+   or along the heading that rollouts in copies of the system find best.
 
-:func:`episode_lower_bound_s` bounds the mission time of *every* policy on a given episode (the
-same fading draws), and :func:`expected_lower_bound_s` its expectation; docs/model.md derives both.
+docs/model.md measures what each part gains. :func:`episode_lower_bound_s` bounds the mission time
+of *every* policy on a given episode (the same fading draws), and :func:`mission_time_lower_bound_s`
+its expectation; docs/model.md derives both.
 """
 
 from __future__ import annotations
@@ -262,8 +264,9 @@ class Planner:
 
 
 def make_planner(seed: int | None = None, **options) -> Planner:
-    """The planner with its defaults (``seed`` is unused: the planner is deterministic)."""
-    return Planner(PlannerConfig(**options))
+    """The planner with ``options`` (PlannerConfig fields); ``seed`` seeds the rollout flight's
+    own fading draws (the other parts are deterministic)."""
+    return Planner(PlannerConfig(**options, seed=0 if seed is None else int(seed)))
 
 
 # ---------------------------------------------------------------------------------------------
