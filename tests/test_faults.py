@@ -7,8 +7,12 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import shutil
+import struct
 import tracemalloc
 import typing
+import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -235,3 +239,121 @@ def test_steps_per_second_after_resume_counts_this_calls_steps(tmp_path, capsys)
     steps, wall, rate = int(found[1]), float(found[2]), int(found[3])
     assert steps == 16
     assert steps / (wall + 0.05) - 1 <= rate <= steps / max(wall - 0.05, 1e-9) + 1  # wall is printed to 0.1 s
+
+
+# Checkpoints that are verified -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A tiny native run directory (2 updates); tests work on copies of it."""
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+
+    out = tmp_path_factory.mktemp("run")
+    train(TrainConfig(num_envs=2, rollout_steps=4, steps=16, episodes=None, hidden_sizes=(8,)),
+          EnvConfig(ref_gain_db=-30.0, max_time_s=3.0), out_dir=out)
+    return out
+
+
+@pytest.fixture
+def run_copy(trained_run, tmp_path):
+    return Path(shutil.copytree(trained_run, tmp_path / "run"))
+
+
+def _refused_in_one_line(run: Path, capsys) -> str:
+    """The one stderr line of ``uav-marl evaluate`` on a damaged run (exit status 2)."""
+    assert cli_main(["evaluate", str(run), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("checkpoint error: "), err
+    return err
+
+
+def _resaved(run: Path, change) -> None:
+    """Apply ``change`` to the checkpoint's payload and save it with a fresh digest (a consistent file)."""
+    import torch
+
+    from trainers.checkpoint import save_checkpoint
+
+    payload = torch.load(run / "checkpoint.pt", weights_only=True)
+    payload.pop("sha256")
+    change(payload)
+    save_checkpoint(payload, run / "checkpoint.pt")
+
+
+def test_a_flipped_bit_in_a_weight_is_refused(run_copy, capsys):
+    path = run_copy / "checkpoint.pt"
+    with zipfile.ZipFile(path) as archive:  # the largest stored tensor: a weight matrix or its Adam moment
+        entry = max((i for i in archive.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    data = bytearray(path.read_bytes())
+    # A stored (uncompressed) entry: 30 header bytes, the name and the extra field, then the tensor bytes.
+    name_length, extra_length = struct.unpack("<HH", data[entry.header_offset + 26:entry.header_offset + 30])
+    data[entry.header_offset + 30 + name_length + extra_length + entry.file_size // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    err = _refused_in_one_line(run_copy, capsys)
+    assert f"checkpoint error: {path}: sha256 mismatch" in err
+
+
+def test_nan_weights_are_refused_naming_the_tensor(run_copy, capsys):
+    def poison(payload):
+        agent = payload["agents"][0]
+        name = next(k for k, v in payload["learners"][agent]["actor"].items() if v.is_floating_point())
+        payload["learners"][agent]["actor"][name].view(-1)[0] = float("nan")
+        poison.name = f"learners.{agent}.actor.{name}"
+
+    _resaved(run_copy, poison)
+    err = _refused_in_one_line(run_copy, capsys)
+    assert f"{run_copy / 'checkpoint.pt'}: {poison.name} holds NaN or inf" in err
+
+
+@pytest.mark.parametrize(("counters", "message"), [
+    ({"update": -1}, "loop counter update = -1 is not a non-negative integer"),
+    ({"global_step": 10**12}, "global_step = 1000000000000 is not update x num_envs x rollout_steps = 2 x 8"),
+    ({"episodes": 17}, "episodes = 17 exceeds global_step = 16"),
+    ({"wall_time_s": float("inf")}, "wall_time_s = inf is not a finite non-negative number"),
+])
+def test_an_out_of_range_loop_counter_is_refused(run_copy, capsys, counters, message):
+    _resaved(run_copy, lambda payload: payload["loop"].update(counters))
+    assert message in _refused_in_one_line(run_copy, capsys)
+
+
+def test_a_refused_pickle_keeps_torchs_warning(tmp_path, capsys):
+    import torch
+
+    from trainers.checkpoint import FORMAT, VERSION
+
+    torch.save({"format": FORMAT, "version": VERSION, "code": _RunsCode()}, tmp_path / "checkpoint.pt")
+    err = _refused_in_one_line(tmp_path, capsys)
+    assert "it holds Python objects (GLOBAL print), not only tensors and plain containers, and was refused" in err
+    assert "`weights_only` set to `False` will likely succeed, but it can result in arbitrary code execution" in err
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_checkpoints_hold_no_history_and_resume_reads_it_from_the_csvs(run_copy):
+    import torch
+
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+
+    before = (run_copy / "checkpoint.pt").stat().st_size
+    payload = torch.load(run_copy / "checkpoint.pt", weights_only=True)
+    assert not {"history", "updates"} & set(payload["loop"])
+    config = TrainConfig(num_envs=2, rollout_steps=4, steps=64, episodes=None, hidden_sizes=(8,))
+    result = train(config, EnvConfig(ref_gain_db=-30.0, max_time_s=3.0), out_dir=run_copy, resume=True)
+    assert abs((run_copy / "checkpoint.pt").stat().st_size - before) < 100  # 4x the episodes, the same size
+    logged = np.loadtxt(run_copy / "episodes.csv", delimiter=",", skiprows=1, usecols=2)
+    assert np.array_equal(result.history["mission_time_s"], logged) and len(result.updates) == 8
+
+
+@pytest.mark.parametrize(("damage", "message"), [
+    (lambda text: text.replace("3.0", "abc", 1), "episodes.csv: line 2: could not convert string to float: 'abc'"),
+    (lambda text: text.splitlines()[0] + "\n", "episodes.csv: 0 rows, but the checkpoint counts"),
+])
+def test_resume_refuses_logs_that_do_not_fit_the_checkpoint(run_copy, capsys, damage, message):
+    episodes = run_copy / "episodes.csv"
+    episodes.write_text(damage(episodes.read_text()))
+    assert cli_main(["train", "--resume", "--out", str(run_copy), "--steps", "32", "--quiet"]) == 2
+    err = capsys.readouterr().err.splitlines()[-1]  # after the "resuming ..." line
+    assert err.startswith("checkpoint error: ") and message in err, err

@@ -1,11 +1,16 @@
-"""Checkpoints of native training runs: written atomically, read with ``weights_only=True``.
+"""Checkpoints of native training runs: written atomically, read with ``weights_only=True``, verified.
 
 A run directory holds ``checkpoint.pt`` (the latest), ``config.yaml``, ``metrics.csv``,
 ``episodes.csv`` and TensorBoard event files under ``tb/``. A checkpoint is a dict::
 
     {"format": FORMAT, "version": VERSION, "train_config": {...}, "env_config": {...},
      "agents": [...], "learners": {agent: learner.state_dict()}, "loop": {...}, "env": {...},
-     "torch_rng": ByteTensor}
+     "torch_rng": ByteTensor, "sha256": hex digest of everything else}
+
+The loop entry holds counters, not the episode and update histories: those are the run
+directory's episodes.csv and metrics.csv, which a resume reads back (so checkpoints stay small).
+On load the digest is recomputed (a flipped bit anywhere is refused), every floating-point tensor
+must be finite and the loop counters must be consistent.
 
 numpy arrays are stored as tensors (tagged), because the safe unpickler only rebuilds tensors and
 plain Python containers. Any failure to read or fit a checkpoint is a :class:`CheckpointError` with a
@@ -15,7 +20,11 @@ can name the run directory's files and errors on an install without torch.
 
 from __future__ import annotations
 
+import hashlib
+import math
 import os
+import pickle
+import re
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -25,7 +34,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "uav-marl-native"
-VERSION = 1
+VERSION = 2  # 2: a sha256 digest; histories in the run directory's CSVs, not in the checkpoint
 CHECKPOINT_NAME = "checkpoint.pt"
 _NDARRAY = "__ndarray__"
 
@@ -54,17 +63,19 @@ class RunState:
     wall_time_s: float = 0.0
 
     def to_payload(self, wall_time_s: float) -> dict[str, Any]:
-        """The checkpoint's ``loop`` entry, with the training time so far."""
+        """The checkpoint's ``loop`` entry, with the training time so far (``history`` and ``updates``
+        are the rows of episodes.csv and metrics.csv, not stored here)."""
         return to_storable({"update": self.update, "global_step": self.global_step, "episodes": self.episodes,
-                            "wall_time_s": wall_time_s, "obs": self.obs, "ep_return": self.ep_return,
-                            "history": self.history, "updates": self.updates})
+                            "wall_time_s": wall_time_s, "obs": self.obs, "ep_return": self.ep_return})
 
     @classmethod
-    def from_payload(cls, payload: dict[str, Any], agents: tuple[str, ...]) -> RunState:
+    def from_payload(cls, payload: dict[str, Any], agents: tuple[str, ...], history: dict[str, list],
+                     updates: list[dict[str, float]]) -> RunState:
+        """The state of a checkpoint's ``loop`` entry with the history and updates read from the CSVs."""
         loop = from_storable(payload)
         return cls(obs={a: np.asarray(loop["obs"][a], dtype=np.float32) for a in agents},
                    ep_return={a: np.asarray(loop["ep_return"][a], dtype=np.float64) for a in agents},
-                   history={k: list(v) for k, v in loop["history"].items()}, updates=list(loop["updates"]),
+                   history=history, updates=updates,
                    update=int(loop["update"]), global_step=int(loop["global_step"]), episodes=int(loop["episodes"]),
                    wall_time_s=float(loop["wall_time_s"]))
 
@@ -115,6 +126,108 @@ def atomic_save(payload: dict[str, Any], path: Path) -> None:
         raise
 
 
+def payload_digest(payload: Any) -> str:
+    """SHA-256 of a checkpoint payload's content: keys in order, tensors by dtype, shape and bytes,
+    other leaves by type and repr (exact for floats)."""
+    import torch
+
+    digest = hashlib.sha256()
+
+    def feed(obj: Any) -> None:
+        if isinstance(obj, dict):
+            digest.update(b"{%d" % len(obj))
+            for key, value in obj.items():
+                feed(key)
+                feed(value)
+        elif isinstance(obj, (list, tuple)):
+            digest.update(b"[%d" % len(obj))
+            for value in obj:
+                feed(value)
+        elif isinstance(obj, torch.Tensor):
+            flat = obj.detach().cpu().contiguous().reshape(-1)
+            digest.update(f"T{flat.dtype}{tuple(obj.shape)}".encode())
+            digest.update(flat.view(torch.uint8).numpy().tobytes())
+        else:
+            digest.update(repr((type(obj).__name__, obj)).encode())
+
+    feed(payload)
+    return digest.hexdigest()
+
+
+def save_checkpoint(payload: dict[str, Any], path: Path) -> None:
+    """:func:`atomic_save` of ``payload`` with its digest (``sha256``), which load_checkpoint verifies."""
+    atomic_save({**payload, "sha256": payload_digest(payload)}, path)
+
+
+def _non_finite_tensor(obj: Any, where: str) -> str | None:
+    """The dotted name of the first floating-point tensor in ``obj`` holding NaN or inf, or None."""
+    import torch
+
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, (list, tuple)):
+        items = enumerate(obj)
+    else:
+        if isinstance(obj, torch.Tensor) and obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
+            return where
+        return None
+    for key, value in items:
+        found = _non_finite_tensor(value, f"{where}.{key}" if where else str(key))
+        if found is not None:
+            return found
+    return None
+
+
+def _counter_problem(payload: dict[str, Any]) -> str | None:
+    """What is inconsistent in the loop counters, or None: each update is one rollout of
+    num_envs x rollout_steps env steps, and an episode takes at least one step."""
+    loop, train = payload["loop"], payload["train_config"]
+    counters = {name: loop.get(name) for name in ("update", "global_step", "episodes")}
+    for name, value in counters.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            return f"loop counter {name} = {value!r} is not a non-negative integer"
+    wall = loop.get("wall_time_s")
+    if not isinstance(wall, float) or not math.isfinite(wall) or wall < 0:
+        return f"loop wall_time_s = {wall!r} is not a finite non-negative number"
+    steps_per_update = int(train.get("num_envs", 0)) * int(train.get("rollout_steps", 0))
+    if counters["global_step"] != counters["update"] * steps_per_update:
+        return (f"loop counter global_step = {counters['global_step']} is not update x num_envs x rollout_steps "
+                f"= {counters['update']} x {steps_per_update}")
+    if counters["episodes"] > counters["global_step"]:
+        return f"loop counter episodes = {counters['episodes']} exceeds global_step = {counters['global_step']}"
+    return None
+
+
+def verify_checkpoint(payload: dict[str, Any], file: Path) -> None:
+    """CheckpointError ``FILE: what is wrong`` unless the digest matches, every floating-point tensor
+    is finite and the loop counters are consistent."""
+    stored = payload.pop("sha256", None)
+    if stored is None:
+        raise CheckpointError(f"{file}: no sha256 digest; it was not written by uav-marl's save_checkpoint")
+    if payload_digest(payload) != stored:
+        raise CheckpointError(f"{file}: sha256 mismatch: the file changed after it was written (a flipped bit, "
+                              f"a partial copy or an edit); use an intact copy or train anew")
+    non_finite = _non_finite_tensor(payload, "")
+    if non_finite is not None:
+        raise CheckpointError(f"{file}: {non_finite} holds NaN or inf")
+    problem = _counter_problem(payload)
+    if problem is not None:
+        raise CheckpointError(f"{file}: {problem}")
+
+
+def _refusal_reason(err: Exception) -> str:
+    """Why torch's safe unpickler refused a file, in one line, keeping its warning about weights_only=False."""
+    if not isinstance(err, pickle.UnpicklingError):
+        return f"it is corrupt, truncated or holds more than tensors and plain containers ({type(err).__name__})"
+    text = " ".join(str(err).split())
+    refused = re.search(r"GLOBAL ([\w.]+)", text)
+    warning = re.search(r"Re-running .*?arbitrary code execution\.(?: Do it only if you got the file from a "
+                        r"trusted source\.)?", text)
+    what = f" (GLOBAL {refused[1]})" if refused else ""
+    return (f"it holds Python objects{what}, not only tensors and plain containers, and was refused; "
+            f"torch's warning: {warning[0] if warning else text[:300]}")
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
@@ -148,8 +261,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         payload = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
-        raise CheckpointError(f"cannot read checkpoint {file}: it is corrupt, truncated or holds more than "
-                              f"tensors and plain containers ({type(err).__name__})") from None
+        raise CheckpointError(f"cannot read checkpoint {file}: {_refusal_reason(err)}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{file} is not a uav-marl native checkpoint (format {FORMAT!r} expected)")
     if payload.get("version") != VERSION:
@@ -158,6 +270,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     missing = [k for k in ("train_config", "env_config", "agents", "learners", "loop") if k not in payload]
     if missing:
         raise CheckpointError(f"{file} is incomplete: missing {', '.join(missing)}")
+    verify_checkpoint(payload, file)
     payload["path"] = str(file)
     return payload
 

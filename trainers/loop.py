@@ -32,14 +32,14 @@ from trainers.checkpoint import (
     VERSION,
     CheckpointError,
     RunState,
-    atomic_save,
     from_storable,
     load_checkpoint,
+    save_checkpoint,
     to_storable,
 )
 from trainers.config import TrainConfig
 from trainers.learner import Learner
-from trainers.logger import RunLogger, progress_bar, write_run_config
+from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
 from trainers.ppo import PPOLearner
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
@@ -181,8 +181,7 @@ class EpisodeTracker:
 
     @staticmethod
     def empty_history(agents: tuple[str, ...]) -> dict[str, list]:
-        return {key: [] for key in ("episode", "global_step", "mission_time_s", "success",
-                                    *(f"return/{a}" for a in agents))}
+        return {key: [] for key in episode_fields(agents)}
 
     def add_rewards(self, rewards: dict[str, np.ndarray]) -> None:
         for a in self.agents:
@@ -259,10 +258,12 @@ class TrainingRun:
         self.start_step = self.state.global_step
 
     def _restore(self, checkpoint: dict[str, Any]) -> RunState:
+        loop = checkpoint["loop"]  # load_checkpoint has checked its counters
+        updates, history = logged_rows(self.out, self.agents, loop["update"], loop["episodes"])
         try:
             for agent in self.agents:
                 self.learners[agent].load_state_dict(checkpoint["learners"][agent])
-            state = RunState.from_payload(checkpoint["loop"], self.agents)
+            state = RunState.from_payload(loop, self.agents, history, updates)
             self.sim.set_state(from_storable(checkpoint["env"]))
             torch.set_rng_state(checkpoint["torch_rng"])
         except (KeyError, RuntimeError, ValueError, TypeError) as err:
@@ -326,7 +327,7 @@ class TrainingRun:
             "env": to_storable(self.sim.get_state()),
             "torch_rng": torch.get_rng_state(),
         }
-        atomic_save(payload, self.out / CHECKPOINT_NAME)
+        save_checkpoint(payload, self.out / CHECKPOINT_NAME)
 
     def result(self) -> TrainResult:
         history = {k: np.asarray(v, dtype=bool if k == "success" else
