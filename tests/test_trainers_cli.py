@@ -132,6 +132,26 @@ def test_resume_without_a_checkpoint_is_an_error(tmp_path, capsys):
     assert not missing.exists()
 
 
+def test_resume_reads_the_checkpoint_once(tmp_path, monkeypatch, capsys):
+    """The CLI reads the checkpoint for the run's configuration and hands it to the loop."""
+    import trainers.cli
+    import trainers.loop
+    from trainers.checkpoint import load_checkpoint
+
+    _tiny_run(tmp_path)
+    reads = []
+
+    def counting_load(path):
+        reads.append(path)
+        return load_checkpoint(path)
+
+    monkeypatch.setattr(trainers.cli, "load_checkpoint", counting_load)
+    monkeypatch.setattr(trainers.loop, "load_checkpoint", counting_load)
+    assert uav_main(["train", "--resume", "--out", str(tmp_path), "--steps", "16", "--quiet"]) == 0
+    assert len(reads) == 1
+    assert "resuming" in capsys.readouterr().err
+
+
 def _tiny_run(out: Path) -> None:
     from trainers.config import TrainConfig
     from trainers.loop import train

@@ -142,9 +142,11 @@ def _holds_run(out: Path, backend: str) -> bool:
     return is_checkpoint(out) if backend == "rllib" else (out / CHECKPOINT_NAME).exists()
 
 
-def resumed_configs(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig]:
-    """The configuration of the run to resume, with the budget flags applied (the resume rules of
-    both backends: --out must hold a checkpoint, and only --episodes / --steps may change)."""
+def resumed_run(args: argparse.Namespace,
+                parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig, dict[str, Any] | None]:
+    """The configuration of the run to resume, with the budget flags applied, and (native) its
+    checkpoint, read once here; the resume rules of both backends: --out must hold a checkpoint, and
+    only --episodes / --steps may change."""
     out = Path(args.out) if args.out else None
     if out is None:
         parser.error("--resume needs --out RUN_DIR (the run to continue)")
@@ -156,6 +158,7 @@ def resumed_configs(args: argparse.Namespace, parser: argparse.ArgumentParser) -
     if not _holds_run(out, args.backend):
         what = "RLlib checkpoint" if args.backend == "rllib" else CHECKPOINT_NAME
         parser.error(f"--resume: no {what} in {out}; check the path, or drop --resume to start anew")
+    checkpoint = None
     if args.backend == "rllib":
         meta = read_checkpoint_meta(out)
         train_config, env_config = from_mapping(TrainConfig, meta["train_config"]), from_mapping(EnvConfig,
@@ -167,7 +170,7 @@ def resumed_configs(args: argparse.Namespace, parser: argparse.ArgumentParser) -
         train_config, env_config = configs_from_checkpoint(checkpoint)
         print(f"resuming {out} from update {int(checkpoint['loop']['update'])} "
               f"({int(checkpoint['loop']['episodes'])} episodes)", file=sys.stderr)
-    return _with_budget(args, train_config), env_config
+    return _with_budget(args, train_config), env_config, checkpoint
 
 
 def train_main(argv: Sequence[str]) -> int:
@@ -181,8 +184,9 @@ def train_main(argv: Sequence[str]) -> int:
         parser.error(f"--num-env-runners: {args.num_env_runners} is out of range; allowed [0, inf)")
     if args.backend == "native" and _given(args, RLLIB_FLAGS):
         parser.error(f"{', '.join(_given(args, RLLIB_FLAGS))}: only with --backend rllib")
+    checkpoint = None
     if args.resume:
-        train_config, env_config = resumed_configs(args, parser)
+        train_config, env_config, checkpoint = resumed_run(args, parser)
         out = Path(args.out)
     else:
         train_config, env_config = configs_from_args(args, parser)
@@ -193,7 +197,7 @@ def train_main(argv: Sequence[str]) -> int:
         from trainers.rllib.launch import launch
 
         return launch(args, train_config, env_config, out)
-    return train_native(train_config, env_config, out, resume=args.resume, progress=not args.quiet)
+    return train_native(train_config, env_config, out, checkpoint=checkpoint, progress=not args.quiet)
 
 
 def default_run_dir(backend: str, train_config: TrainConfig) -> Path:
@@ -202,13 +206,15 @@ def default_run_dir(backend: str, train_config: TrainConfig) -> Path:
     return Path("runs") / f"{train_config.layout}_s{train_config.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *, resume: bool,
-                 progress: bool) -> int:
-    """Train with the native loop and print what it did."""
+def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
+                 checkpoint: dict[str, Any] | None, progress: bool) -> int:
+    """Train with the native loop (resuming from ``checkpoint``, read from ``out``, if given) and
+    print what it did."""
     from trainers import loop
 
     start = time.perf_counter()
-    result = loop.train(train_config, env_config, out_dir=out, resume=resume, progress=progress)
+    result = loop.train(train_config, env_config, out_dir=out, resume=checkpoint is not None, progress=progress,
+                        checkpoint=checkpoint)
     wall = time.perf_counter() - start
     times = result.history["mission_time_s"][-100:]
     success = result.history["success"][-100:]

@@ -339,7 +339,7 @@ class TrainingRun:
 
 def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_dir: str | Path | None = None,
           resume: bool = False, progress: bool = False, learners: Mapping[str, Learner] | None = None,
-          stop_after_updates: int | None = None) -> TrainResult:
+          stop_after_updates: int | None = None, checkpoint: dict[str, Any] | None = None) -> TrainResult:
     """Train one learner per agent of ``train_config.layout`` on ``env_config``.
 
     Args:
@@ -352,18 +352,21 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
         learners: replace some agents' PPOLearners by your own objects (see trainers.learner).
         stop_after_updates: stop (with a checkpoint) after this many updates in this call, whatever
             the budget; for tests and for splitting a run.
+        checkpoint: with ``resume``, the checkpoint of ``out_dir`` if the caller has read it already
+            (``uav-marl train --resume`` reads it for the configs), so that it is not read twice.
     """
     cfg = train_config
     env_config = env_config if env_config is not None else EnvConfig()
     out = Path(out_dir) if out_dir is not None else None
     torch.set_num_threads(cfg.torch_threads)
-    checkpoint = None
-    if resume:
-        if out is None:
-            raise ValueError("resume needs out_dir")
-        if (out / CHECKPOINT_NAME).exists():
-            checkpoint = load_checkpoint(out)
-            check_compatible(checkpoint, cfg, env_config)
+    if not resume:
+        checkpoint = None
+    elif out is None:
+        raise ValueError("resume needs out_dir")
+    elif checkpoint is None and (out / CHECKPOINT_NAME).exists():
+        checkpoint = load_checkpoint(out)
+    if checkpoint is not None:
+        check_compatible(checkpoint, cfg, env_config)
     run = TrainingRun(cfg, env_config, out, learners, checkpoint)
     bar = progress_bar(progress, cfg, run.state.episodes if cfg.episodes is not None else run.state.global_step)
     updates_this_call = 0
