@@ -19,7 +19,7 @@ pytest.importorskip("ray.rllib")
 torch = pytest.importorskip("torch")
 
 from trainers.cli import main as uav_marl_main  # noqa: E402
-from trainers.config import build_configs  # noqa: E402
+from trainers.config import RLLIB_BASE_VALUES, build_configs  # noqa: E402
 from trainers.rllib import algorithm, checkpoints, env_wrapper, metrics, ray_setup, training  # noqa: E402
 from uav_marl.evaluation import run_episodes, summarise  # noqa: E402
 from uav_marl.vector import LAYOUTS, UAVSemComVector  # noqa: E402
@@ -93,7 +93,7 @@ def test_truncation_reported_as_termination_when_not_bootstrapping(ends_task):
         _, _, term, trunc, infos = env.step({a: env.action_space[a].sample() for a in env.agents})
     assert term["__all__"] is ends_task and trunc["__all__"] is not ends_task
     assert infos["channel_agent"]["success"] is False and infos["channel_agent"]["mission_time_s"] == 3.0
-    config = algorithm.build_algo_config(*build_configs({"layout": "hybrid"}, {}))
+    config = algorithm.build_algo_config(*build_configs({**RLLIB_BASE_VALUES, "layout": "hybrid"}, {}))
     assert config.env_config["truncation_ends_task"] is True  # TrainConfig.bootstrap_truncation defaults to false
 
 
@@ -102,7 +102,7 @@ def test_train_two_iterations_and_checkpoint_round_trip(ray_local, tmp_path, lay
     from ray.rllib.algorithms.algorithm import Algorithm
     from ray.rllib.core.columns import Columns
 
-    train_config, env_config = build_configs({**TINY_TRAIN, "layout": layout}, TINY_ENV)
+    train_config, env_config = build_configs({**RLLIB_BASE_VALUES, **TINY_TRAIN, "layout": layout}, TINY_ENV)
     summary = training.train(train_config, env_config, tmp_path, verbose=False, max_iterations=2)
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [m["iteration"] for m in lines] == [1, 2]
@@ -165,7 +165,8 @@ def test_cli_resume_continues_the_run(ray_local, tmp_path):
 
 
 def test_tuner_gets_the_algorithm_class(ray_local, tmp_path):
-    train_config, env_config = build_configs({**TINY_TRAIN, "steps": 100, "layout": "triple"}, TINY_ENV)
+    train_config, env_config = build_configs({**RLLIB_BASE_VALUES, **TINY_TRAIN, "steps": 100, "layout": "triple"},
+                                             TINY_ENV)
     summary = training.tune_train(train_config, env_config, tmp_path, max_iterations=1)
     assert summary["final"]["env_steps"] == 100 and checkpoints.is_checkpoint(tmp_path)
     assert checkpoints.policy_from_checkpoint(tmp_path)[2] == "triple"
