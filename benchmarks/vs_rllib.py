@@ -4,7 +4,8 @@
     python benchmarks/vs_rllib.py --layout triple --steps 61440 --json results.json
     python benchmarks/vs_rllib.py --env-config uav_marl/configs/default.yaml --num-env-runners 2
 
-Both trainers get one TrainConfig (the defaults, or ``--set train.KEY=VALUE``; the report prints
+Both trainers get one TrainConfig (the defaults with ``RLLIB_BASE_VALUES`` on top, the options RLlib
+can honour: MLP channel head, no utility advantage; or ``--set train.KEY=VALUE``; the report prints
 its batch layout and networks: separate actor and critic MLPs of ``hidden_sizes`` per agent, torch
 on ``torch_threads`` threads) and the same step budget, which both round up to whole updates. Each
 runs in its own child process, one after the other, so neither competes with the other and each
@@ -139,10 +140,11 @@ def native_curve(history: dict[str, np.ndarray], update_steps: list[int]) -> lis
 # Children: one trainer each
 # ---------------------------------------------------------------------------------------------
 def _configs(spec: dict) -> tuple[Any, Any]:
-    from trainers.config import build_configs
+    from trainers.config import RLLIB_BASE_VALUES, build_configs
 
-    train_values = {**spec["train"], "layout": spec["layout"], "seed": spec["seed"], "steps": spec["steps"],
-                    "episodes": None}
+    # Both trainers run the options RLlib can honour (the native-only heads would be refused there).
+    train_values = {**RLLIB_BASE_VALUES, **spec["train"], "layout": spec["layout"], "seed": spec["seed"],
+                    "steps": spec["steps"], "episodes": None}
     return build_configs(train_values, spec["env"])
 
 
