@@ -18,6 +18,12 @@ the learner. ``state_dict()`` / ``load_state_dict()`` are called between updates
 must hold only tensors, numbers, strings and (nested) lists/dicts of those, as ``torch.load(...,
 weights_only=True)`` reads them back.
 
+A learner with a truthy ``utility_dims`` attribute also gets, before each ``observe``,
+``learner.observe_utility(weight, user_utility)``: the env's (B, N) ``utility_weight`` and
+``user_utility`` infos, whose products sum to the utility part of the reward (PPOLearner's eta
+advantage uses them). The loop adds ``potential_shaping`` (a TrainConfig option) to every learner's
+reward before ``observe``.
+
 Any object with these methods can replace one agent's :class:`~trainers.ppo.PPOLearner`::
 
     from trainers.loop import train

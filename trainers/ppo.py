@@ -398,12 +398,11 @@ class PPOLearner:
         return self._to_env(action)
 
     @torch.no_grad()
-    def observe_utility(self, weight: np.ndarray, user_utility: np.ndarray, obs: torch.Tensor | None = None) -> None:
+    def observe_utility(self, weight: np.ndarray, user_utility: np.ndarray) -> None:
         """Record the utility part of the last step's reward, per user: r_u = sum_n weight_n utility_n
         (the env's ``utility_weight`` and ``user_utility`` infos, (B, utility_dims) each). Called before
         :meth:`observe` by the loop when ``utility_dims`` is set."""
-        obs_t = self._obs[-1] if obs is None else obs
-        self._utility.append((torch.as_tensor(weight, dtype=torch.float32), self.utility_critic(obs_t),
+        self._utility.append((torch.as_tensor(weight, dtype=torch.float32), self.utility_critic(self._obs[-1]),
                               torch.as_tensor(user_utility, dtype=torch.float32)))
 
     @torch.no_grad()
