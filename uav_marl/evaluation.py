@@ -184,7 +184,7 @@ def evaluate(policy: Policy, config: EnvConfig, layout: str = "hybrid", episodes
 
 
 def format_references(name: str, report: dict[str, Any]) -> list[str]:
-    """Lines that print :func:`paired_references`' report beside a method called ``name``."""
+    """Lines that print :func:`evaluate`'s references and paired differences beside a method called ``name``."""
     lines = [format_summary(ref, summary) for ref, summary in report["references"].items()]
     for ref, diff in report["paired_difference_s"].items():
         lines.append(f"paired difference ({name} - {ref}): {diff['mean']:+.2f} s "
