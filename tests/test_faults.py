@@ -5,10 +5,16 @@ docs/reliability.md lists what the package promises and which test here shows ea
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
+import os
 import re
 import shutil
+import signal
 import struct
+import subprocess
+import sys
 import tracemalloc
 import typing
 import zipfile
@@ -357,3 +363,137 @@ def test_resume_refuses_logs_that_do_not_fit_the_checkpoint(run_copy, capsys, da
     assert cli_main(["train", "--resume", "--out", str(run_copy), "--steps", "32", "--quiet"]) == 2
     err = capsys.readouterr().err.splitlines()[-1]  # after the "resuming ..." line
     assert err.startswith("checkpoint error: ") and message in err, err
+
+
+# Run directories: one writer, no litter, no silent loss -------------------------------------------
+TINY_TRAIN = ["--set", "train.num_envs=2", "--set", "train.rollout_steps=4", "--set", "train.hidden_sizes=[8]",
+              "--set", "ref_gain_db=-30", "--set", "max_time_s=3", "--quiet"]
+HOLDER = """
+import sys
+from pathlib import Path
+from trainers.rundir import hold_directory
+with hold_directory(sys.argv[1], sys.argv[2]):
+    (Path(sys.argv[1]) / "checkpoint.pt").write_bytes(b"the first run's checkpoint")
+    print("held", flush=True)
+    sys.stdin.read()  # until the test closes stdin
+"""
+
+
+@contextlib.contextmanager
+def _held_by_another_process(directory: Path, what: str = "run directory"):
+    """A second Python process holding ``directory`` (and writing into it) for the block; yields its PID."""
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(directory), what], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
+    try:
+        assert holder.stdout.readline() == "held\n"
+        yield holder.pid
+    finally:
+        holder.stdin.close()
+        assert holder.wait(timeout=30) == 0
+
+
+def _contents(directory: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
+
+
+def test_a_second_process_on_a_run_directory_is_refused_and_the_first_files_intact(tmp_path, capsys):
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+    from trainers.rundir import DirectoryInUse
+
+    run = tmp_path / "run"
+    with _held_by_another_process(run) as pid:
+        before = _contents(run)
+        for flags in ([*TINY_TRAIN, "--steps", "8"], ["--resume", "--steps", "8"], [*TINY_TRAIN, "--force"]):
+            assert cli_main(["train", "--out", str(run), *flags]) == 2
+            err = capsys.readouterr().err
+            assert err == (f"uav-marl train: run directory {run} is in use by another uav-marl process (PID {pid}); "
+                           f"wait for it to finish or choose another directory\n"), err
+        with pytest.raises(DirectoryInUse, match=f"PID {pid}"):
+            train(TrainConfig(num_envs=2, rollout_steps=4, steps=8, episodes=None), out_dir=run)
+        assert _contents(run) == before
+
+
+def test_a_second_sweep_on_a_results_folder_is_refused(tmp_path, capsys):
+    with _held_by_another_process(tmp_path / "users", "results folder") as pid:
+        assert cli_main(["experiment", "users", "--out", str(tmp_path)]) == 2
+        assert f"results folder {tmp_path / 'users'} is in use by another uav-marl process (PID {pid})" in \
+            capsys.readouterr().err
+        assert not (tmp_path / "users" / "runs.csv").exists()
+
+
+def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
+    from trainers.rundir import lock_holder
+
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path), "run directory"], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert holder.stdout.readline() == "held\n" and lock_holder(tmp_path) == holder.pid
+    holder.kill()
+    holder.wait(timeout=30)
+    assert lock_holder(tmp_path) is None
+
+
+def test_train_into_a_non_empty_directory_needs_resume_or_force(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("someone's notes")
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["train", "--out", str(tmp_path), *TINY_TRAIN, "--steps", "8"])
+    assert exit_info.value.code == 2
+    assert f"--out: {tmp_path} is not empty (notes.txt); choose an empty or new directory, or pass --force" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "checkpoint.pt").exists()
+    assert cli_main(["train", "--out", str(tmp_path), *TINY_TRAIN, "--steps", "8", "--force"]) == 0
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "notes.txt").read_text() == "someone's notes"
+
+
+def _trained_once(out: Path) -> int:
+    """A tiny run in ``out`` (one update); returns the update its checkpoint holds."""
+    from trainers.checkpoint import load_checkpoint
+
+    assert cli_main(["train", "--out", str(out), *TINY_TRAIN, "--steps", "8", "--set",
+                     "train.checkpoint_every=1"]) == 0
+    return load_checkpoint(out)["loop"]["update"]
+
+
+def _fsync_of_checkpoint(action):
+    """os.fsync that runs ``action`` when the file synced is a checkpoint being written."""
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        if "checkpoint.pt" in os.readlink(f"/proc/self/fd/{fd}"):
+            action()
+        real_fsync(fd)
+
+    return fsync
+
+
+def test_sigterm_during_a_checkpoint_write_removes_tmp_files_and_keeps_the_previous(tmp_path, monkeypatch):
+    from trainers.checkpoint import load_checkpoint
+
+    update = _trained_once(tmp_path)
+    (tmp_path / "config.yaml.left-by-a-kill.tmp").write_text("half")
+    monkeypatch.setattr(os, "fsync", _fsync_of_checkpoint(lambda: os.kill(os.getpid(), signal.SIGTERM)))
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["train", "--resume", "--out", str(tmp_path), "--steps", "32"])
+    assert exit_info.value.code == 128 + signal.SIGTERM
+    assert not list(tmp_path.glob("*.tmp"))
+    assert load_checkpoint(tmp_path)["loop"]["update"] == update
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is the run's only
+
+
+def test_a_full_disk_is_one_line_naming_enospc_and_the_previous_checkpoint_stays(tmp_path, monkeypatch, capsys):
+    from trainers.checkpoint import load_checkpoint
+
+    update = _trained_once(tmp_path)
+    previous = (tmp_path / "checkpoint.pt").read_bytes()
+
+    def disk_full() -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", _fsync_of_checkpoint(disk_full))
+    capsys.readouterr()
+    assert cli_main(["train", "--resume", "--out", str(tmp_path), "--steps", "32"]) == 1
+    err = capsys.readouterr().err.splitlines()[-1]  # after the "resuming ..." line
+    assert err == (f"uav-marl train: cannot write {tmp_path / 'checkpoint.pt'}: No space left on device (ENOSPC); "
+                   f"the previous checkpoint.pt is intact"), err
+    assert (tmp_path / "checkpoint.pt").read_bytes() == previous and not list(tmp_path.glob("*.tmp"))
+    assert load_checkpoint(tmp_path)["loop"]["update"] == update

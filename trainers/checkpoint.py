@@ -20,7 +20,9 @@ can name the run directory's files and errors on an install without torch.
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import io
 import math
 import os
 import pickle
@@ -106,24 +108,46 @@ def from_storable(obj: Any) -> Any:
     return obj
 
 
-def atomic_save(payload: dict[str, Any], path: Path) -> None:
-    """torch.save into a temporary file in the same directory, fsync, then os.replace: a reader (or
-    a run killed mid-write) sees either the old checkpoint or the new one, never half of one."""
-    import torch
+class WriteError(RuntimeError):
+    """A run's file could not be written (a full disk, no permission); its previous version is intact."""
 
+
+def write_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` into a temporary file in the same directory, fsync, then os.replace: a reader
+    (or a run killed mid-write) sees either the old file or the new one, never half of one. An
+    OSError (ENOSPC, ...) is a one-line WriteError naming the path; the temporary file is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise WriteError(f"cannot write {path}: {os_error_text(err)}; the previous {path.name} is "
+                             f"intact") from None
         raise
+
+
+def os_error_text(err: OSError) -> str:
+    """``No space left on device (ENOSPC)``: the message and the errno's name, which people search for."""
+    name = errno.errorcode.get(err.errno, str(err.errno)) if err.errno is not None else "no errno"
+    return f"{err.strerror or err} ({name})"
+
+
+def atomic_save(payload: dict[str, Any], path: Path) -> None:
+    """torch.save into memory (torch turns a failed file write into an error without its errno; a
+    checkpoint holds no history, so it is small), then :func:`write_atomically`."""
+    import torch
+
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    write_atomically(path, buffer.getvalue())
 
 
 def payload_digest(payload: Any) -> str:
@@ -229,11 +253,7 @@ def _refusal_reason(err: Exception) -> str:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    write_atomically(path, text.encode())
 
 
 def find_checkpoint(path: str | Path) -> Path | None:

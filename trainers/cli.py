@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, load_checkpoint
+from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, WriteError, find_checkpoint, load_checkpoint
 from trainers.config import (
     RLLIB_BASE_VALUES,
     TrainConfig,
@@ -32,6 +32,7 @@ from trainers.config import (
     load_train_yaml,
 )
 from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint, read_checkpoint_meta
+from trainers.rundir import LOCK_NAME, DirectoryInUse, hold_directory, in_use_message, lock_holder
 from uav_marl import __version__
 from uav_marl.cli import baseline_main
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml
@@ -80,6 +81,8 @@ def train_parser() -> argparse.ArgumentParser:
                                  "runs/rllib-<layout>-s<seed>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (its own config is used)")
+    p.add_argument("--force", action="store_true",
+                   help="start a new run in an --out that is not empty (its logs and checkpoint are replaced)")
     p.add_argument("--quiet", action="store_true", help="no progress bar (RLlib: no per-iteration lines)")
     rllib = p.add_argument_group("RLlib backend (only with --backend rllib)")
     rllib.add_argument("--num-env-runners", type=int, default=None,
@@ -185,19 +188,34 @@ def train_main(argv: Sequence[str]) -> int:
     if args.backend == "native" and _given(args, RLLIB_FLAGS):
         parser.error(f"{', '.join(_given(args, RLLIB_FLAGS))}: only with --backend rllib")
     checkpoint = None
+    if args.resume and args.force:
+        parser.error("--force starts anew and --resume continues: give one")
+    holder = lock_holder(Path(args.out)) if args.out else None
+    if holder is not None:  # before the checkpoint of a resume is read, or the directory checked
+        raise DirectoryInUse(in_use_message(Path(args.out), holder, "run directory"))
     if args.resume:
         train_config, env_config, checkpoint = resumed_run(args, parser)
         out = Path(args.out)
     else:
         train_config, env_config = configs_from_args(args, parser)
         out = Path(args.out) if args.out else default_run_dir(args.backend, train_config)
-        if _holds_run(out, args.backend):
-            parser.error(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    if args.backend == "rllib":
-        from trainers.rllib.launch import launch
+        if not args.force and _holds_run(out, args.backend):
+            parser.error(f"{out} already holds a run; pass --resume to continue it, --force to start anew there, "
+                         f"or choose another --out")
+        if not args.force and _entries(out):
+            parser.error(f"--out: {out} is not empty ({', '.join(_entries(out)[:5])}); choose an empty or new "
+                         f"directory, or pass --force to train there anyway")
+    with hold_directory(out):
+        if args.backend == "rllib":
+            from trainers.rllib.launch import launch
 
-        return launch(args, train_config, env_config, out)
-    return train_native(train_config, env_config, out, checkpoint=checkpoint, progress=not args.quiet)
+            return launch(args, train_config, env_config, out)
+        return train_native(train_config, env_config, out, checkpoint=checkpoint, progress=not args.quiet)
+
+
+def _entries(directory: Path) -> list[str]:
+    """The names in ``directory`` (none if it does not exist), its lock file aside."""
+    return sorted(p.name for p in directory.iterdir() if p.name != LOCK_NAME) if directory.is_dir() else []
 
 
 def default_run_dir(backend: str, train_config: TrainConfig) -> Path:
@@ -417,6 +435,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
+    except DirectoryInUse as err:
+        print(f"uav-marl {command}: {err}", file=sys.stderr)
+        return 2
+    except WriteError as err:
+        print(f"uav-marl {command}: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

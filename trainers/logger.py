@@ -12,7 +12,7 @@ from typing import Any
 
 import yaml
 
-from trainers.checkpoint import CheckpointError, atomic_write_text
+from trainers.checkpoint import CheckpointError, WriteError, atomic_write_text, os_error_text
 from trainers.config import TrainConfig
 from uav_marl.config import EnvConfig, as_dict
 
@@ -142,7 +142,10 @@ class RunLogger:
     def flush(self) -> None:
         for fh in (self._metrics_fh, self._episodes_fh):
             if fh is not None:
-                fh.flush()
+                try:
+                    fh.flush()
+                except OSError as err:  # ENOSPC surfaces here for the buffered CSV rows
+                    raise WriteError(f"cannot write {fh.name}: {os_error_text(err)}") from None
         if self._writer is not None:
             self._writer.flush()
 

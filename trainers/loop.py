@@ -15,6 +15,7 @@ same step. Every ``rollout_steps`` slots each learner updates on its own data.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import deque
@@ -41,6 +42,7 @@ from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
 from trainers.ppo import PPOLearner
+from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector
@@ -367,7 +369,15 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
         checkpoint = load_checkpoint(out)
     if checkpoint is not None:
         check_compatible(checkpoint, cfg, env_config)
-    run = TrainingRun(cfg, env_config, out, learners, checkpoint)
+    # One writer per run directory (DirectoryInUse for a second process); SIGTERM cleans up *.tmp.
+    with hold_directory(out) if out is not None else contextlib.nullcontext():
+        return _run_to_budget(TrainingRun(cfg, env_config, out, learners, checkpoint), progress,
+                              stop_after_updates)
+
+
+def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | None) -> TrainResult:
+    """Updates until the budget is spent (or ``stop_after_updates`` in this call), checkpointing as configured."""
+    cfg = run.cfg
     bar = progress_bar(progress, cfg, run.state.episodes if cfg.episodes is not None else run.state.global_step)
     updates_this_call = 0
     try:

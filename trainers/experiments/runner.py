@@ -16,6 +16,7 @@ from trainers.experiments.plots import plot_experiment
 from trainers.experiments.spec import REFERENCE_METHODS, Experiment
 from trainers.experiments.store import append_run, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
+from trainers.rundir import hold_directory
 
 
 def _init_worker() -> None:
@@ -31,7 +32,12 @@ def run_experiment(experiment: Experiment, out_root: str | Path = "results", job
     the failures (label, error) of jobs that raised (those get no row and re-run next time).
     """
     out_dir = Path(out_root) / experiment.spec.name
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # One sweep per results folder: two would append every job twice (DirectoryInUse for the second).
+    with hold_directory(out_dir, "results folder"):
+        return _run_pending_jobs(experiment, out_dir, jobs, progress)
+
+
+def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress: bool) -> dict[str, Any]:
     runs_path = out_dir / "runs.csv"
     all_jobs = make_jobs(experiment)
     done = {row["config_hash"] for row in read_runs(runs_path)}

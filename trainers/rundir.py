@@ -1,0 +1,107 @@
+"""One writer per directory: the lock a training run holds on its run directory (and an experiment on
+its results folder) for as long as it writes there.
+
+The lock is ``fcntl.flock`` on ``DIR/.lock``, which holds the holder's PID. The operating system
+releases it when the holder's file is closed, also when the process is killed, so a killed run never
+leaves a stale lock behind. While a directory is held, SIGTERM unwinds the holder like Ctrl-C does
+(``finally`` blocks run) and the directory's ``*.tmp`` files, the halves of atomic writes that did
+not finish, are removed on the way out.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import signal
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+LOCK_NAME = ".lock"
+SIGTERM_EXIT_STATUS = 128 + signal.SIGTERM  # what a shell reports for a process ended by SIGTERM
+
+# Directories this process holds, with how many nested holds: train() inside `uav-marl train`, which
+# holds the directory first, must not lock itself out (flock locks of two opens of one file conflict).
+_held: dict[Path, int] = {}
+
+
+class DirectoryInUse(RuntimeError):
+    """Another process holds the lock of a run directory or results folder."""
+
+
+def lock_holder(directory: Path) -> int | None:
+    """The PID that holds ``directory``'s lock, or None when nobody (or this process) holds it."""
+    path = Path(directory) / LOCK_NAME
+    if Path(directory).resolve() in _held or not path.exists():
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return _pid_in(fd)
+    finally:
+        os.close(fd)  # closing releases a lock taken just to probe
+    return None
+
+
+def _pid_in(fd: int) -> int:
+    text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+    return int(text) if text.isdigit() else -1
+
+
+def in_use_message(directory: Path, pid: int, what: str) -> str:
+    holder = f"PID {pid}" if pid > 0 else "a process that has not yet written its PID"
+    return (f"{what} {directory} is in use by another uav-marl process ({holder}); wait for it to finish or "
+            f"choose another directory")
+
+
+@contextlib.contextmanager
+def hold_directory(directory: str | Path, what: str = "run directory") -> Iterator[Path]:
+    """Hold ``directory`` (created if missing) for the block: DirectoryInUse at once if another
+    process holds it; SIGTERM becomes SystemExit(143) in the block; ``*.tmp`` files are removed at its end."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    key = directory.resolve()
+    if key in _held:
+        _held[key] += 1
+        try:
+            yield directory
+        finally:
+            _held[key] -= 1
+        return
+    fd = os.open(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = _pid_in(fd)
+        os.close(fd)
+        raise DirectoryInUse(in_use_message(directory, pid, what)) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _held[key] = 1
+    try:
+        with _sigterm_unwinds():
+            yield directory
+    finally:
+        for leftover in directory.glob("*.tmp"):
+            leftover.unlink(missing_ok=True)
+        del _held[key]
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds() -> Iterator[None]:
+    """SIGTERM raises SystemExit in the main thread (signal handlers can only be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def unwind(signum: int, frame: object) -> None:
+        raise SystemExit(SIGTERM_EXIT_STATUS)
+
+    previous = signal.signal(signal.SIGTERM, unwind)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
