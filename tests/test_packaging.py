@@ -33,7 +33,8 @@ def test_experiment_specs_find_their_packaged_train_configs():
 
 
 def _module_imports() -> dict[str, set[str]]:
-    """Project module -> the project modules it imports, at module level or inside functions."""
+    """Project module -> the project modules it imports, at module level or inside functions (not
+    those imported for type annotations only)."""
     import ast
 
     modules = {}
@@ -43,8 +44,15 @@ def _module_imports() -> dict[str, set[str]]:
             modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
+        tree = ast.parse(path.read_text())
+        # Imports under `if TYPE_CHECKING:` never run: annotations only.
+        typing_only = {id(inner) for node in ast.walk(tree) if isinstance(node, ast.If)
+                       and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
+                       for inner in ast.walk(node)}
         targets = set()
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
             if isinstance(node, ast.Import):
                 targets |= {alias.name for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:

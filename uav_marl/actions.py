@@ -10,14 +10,62 @@ observations and the :class:`~uav_marl.vector.UAVSemComVector` and returns each 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
-from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT, UAVSemComVector
 
-Policy = Callable[[dict[str, np.ndarray], UAVSemComVector], dict[str, np.ndarray]]
+if TYPE_CHECKING:  # the simulator decodes its actions with this module
+    from uav_marl.vector import UAVSemComVector
+
+# The agents: the keys of every action and observation mapping (uav_marl.vector re-exports them).
+CHANNEL_AGENT = "channel_agent"
+CONTINUOUS_AGENT = "continuous_agent"
+POWER_AGENT = "power_agent"
+
+Policy = Callable[[dict[str, np.ndarray], "UAVSemComVector"], dict[str, np.ndarray]]
+
+
+# Normalised actions in [-1, 1] <-> physical decisions: the simulator decodes with the first of each
+# pair (its compiled kernel repeats the decoding in numba), the non-learning policies encode with the
+# second.
+def eta_from_action(action: np.ndarray, eta_min: float) -> np.ndarray:
+    """Model scale in [eta_min, 1] of an action in [-1, 1]."""
+    return eta_min + 0.5 * (action + 1.0) * (1.0 - eta_min)
+
+
+def action_from_eta(eta: float, eta_min: float) -> float:
+    # eta_min = 1 leaves one model scale: every eta action maps to it.
+    eta_span = 1.0 - eta_min
+    return 2.0 * (eta - eta_min) / eta_span - 1.0 if eta_span > 0 else 0.0
+
+
+def power_from_action(action: np.ndarray, max_power_w: float) -> np.ndarray:
+    """Transmit power in [0, P_max] W of an action in [-1, 1]."""
+    return 0.5 * (action + 1.0) * max_power_w
+
+
+def action_from_power(power_w: np.ndarray, max_power_w: float) -> np.ndarray:
+    return 2.0 * np.asarray(power_w) / max_power_w - 1.0
+
+
+def move_from_action(action: np.ndarray, max_move_m: float) -> np.ndarray:
+    """UAV displacement per axis in [-V_max t_slot, V_max t_slot] m of an action in [-1, 1]."""
+    return action * max_move_m
+
+
+def action_from_move(move_m: np.ndarray, max_move_m: float) -> np.ndarray:
+    """The action of a displacement, clipped to what one slot allows."""
+    # Clipped before the division, which a tiny max_move_m would otherwise overflow.
+    return (np.clip(move_m, -max_move_m, max_move_m) / max_move_m if max_move_m > 0
+            else np.zeros_like(move_m))
+
+
+def joint_channel_indices(code: np.ndarray, num_users: int, num_channels: int) -> np.ndarray:
+    """(B, N) channel indices of (B,) joint codes: user 1 is the least significant base-(M+1) digit."""
+    return (code[:, None] // (num_channels + 1) ** np.arange(num_users)) % (num_channels + 1)
 
 
 def joint_channel_code(channels: np.ndarray, num_channels: int) -> np.ndarray:
@@ -50,13 +98,9 @@ def normalised_actions(sim: UAVSemComVector, channel: np.ndarray, move_m: np.nda
     (P_max when None; ignored by the 'ep' layout, which transmits at P_max)."""
     cfg = sim.config
     b, n = sim.num_envs, cfg.num_users
-    eta_span = 1.0 - cfg.eta_min
-    # eta_min = 1 leaves one model scale: every eta action maps to it.
-    eta_action = 2.0 * (best_model_scale(cfg) - cfg.eta_min) / eta_span - 1.0 if eta_span > 0 else 0.0
-    # Clipped before the division, which a tiny max_move_m would otherwise overflow.
-    move = (np.clip(move_m, -cfg.max_move_m, cfg.max_move_m) / cfg.max_move_m if cfg.max_move_m > 0
-            else np.zeros_like(move_m))
-    power_action = np.ones((b, n)) if power_w is None else 2.0 * np.asarray(power_w) / cfg.max_power_w - 1.0
+    eta_action = action_from_eta(best_model_scale(cfg), cfg.eta_min)
+    move = action_from_move(move_m, cfg.max_move_m)
+    power_action = np.ones((b, n)) if power_w is None else action_from_power(power_w, cfg.max_power_w)
     parts = [np.full((b, n), eta_action)]
     if sim.layout == "hybrid":
         parts.append(power_action)

@@ -25,11 +25,16 @@ import numpy as np
 from gymnasium import spaces
 
 from uav_marl import kernel, physics
+from uav_marl.actions import (
+    CHANNEL_AGENT,
+    CONTINUOUS_AGENT,
+    POWER_AGENT,
+    eta_from_action,
+    joint_channel_indices,
+    move_from_action,
+    power_from_action,
+)
 from uav_marl.config import EnvConfig, from_mapping
-
-CHANNEL_AGENT = "channel_agent"
-CONTINUOUS_AGENT = "continuous_agent"
-POWER_AGENT = "power_agent"
 
 LAYOUTS: dict[str, tuple[str, ...]] = {
     "hybrid": (CHANNEL_AGENT, CONTINUOUS_AGENT),
@@ -291,12 +296,12 @@ class UAVSemComVector:
         cfg, b, n = self.config, self.num_envs, self._n
         channel = self._decode_channel(actions[CHANNEL_AGENT])
         cont = self._continuous(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT])
-        eta = cfg.eta_min + 0.5 * (cont[:, :n] + 1.0) * (1.0 - cfg.eta_min)
-        move = cont[:, -2:] * cfg.max_move_m
+        eta = eta_from_action(cont[:, :n], cfg.eta_min)
+        move = move_from_action(cont[:, -2:], cfg.max_move_m)
         if self.layout == "hybrid":
-            power = 0.5 * (cont[:, n:2 * n] + 1.0) * cfg.max_power_w
+            power = power_from_action(cont[:, n:2 * n], cfg.max_power_w)
         elif self.layout == "triple":
-            power = 0.5 * (self._continuous(POWER_AGENT, actions[POWER_AGENT]) + 1.0) * cfg.max_power_w
+            power = power_from_action(self._continuous(POWER_AGENT, actions[POWER_AGENT]), cfg.max_power_w)
         else:  # Equal Power benchmark: every user at P_max.
             power = np.full((b, n), cfg.max_power_w)
         return {"channel": channel, "eta": eta, "power_w": power, "move_m": move}
@@ -345,8 +350,7 @@ class UAVSemComVector:
         if isinstance(space, spaces.Discrete):
             if np.any((arr < 0) | (arr >= space.n)):
                 raise ValueError(f"{CHANNEL_AGENT}: joint channel code must lie in [0, {space.n - 1}]")
-            # Code = sum_n I_n (M+1)^(n-1): user 1 is the least significant digit.
-            return (arr.astype(np.int64)[:, None] // (m + 1) ** np.arange(n)) % (m + 1)
+            return joint_channel_indices(arr.astype(np.int64), n, m)
         bad = (arr < 0) | (arr > m)
         if bad.any():
             where = np.argwhere(bad)[0]
