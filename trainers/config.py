@@ -24,8 +24,7 @@ from uav_marl.config import (
 )
 from uav_marl.config import field_docs as _field_docs
 from uav_marl.config import spec as _spec
-
-LAYOUT_CHOICES = ("hybrid", "ep", "triple")
+from uav_marl.vector import LAYOUTS
 
 
 @dataclass(frozen=True)
@@ -40,7 +39,7 @@ class TrainConfig:
 
     # What to train -----------------------------------------------------------------------------
     layout: str = _spec("hybrid", "agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), "
-                        "'triple' (Triple PPO, adds power_agent)", choices=LAYOUT_CHOICES)
+                        "'triple' (Triple PPO, adds power_agent)", choices=tuple(LAYOUTS))
     seed: int = _spec(0, "one seed for torch (network init, sampling, minibatches) and the env copies", low=0)
 
     # Budget: exactly one of episodes / steps ---------------------------------------------------
