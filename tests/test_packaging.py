@@ -1,5 +1,6 @@
 """The wheel ships every config file the code reads (the full install check is .ci/installed); the
-modules import each other without cycles, and uav_marl never imports trainers."""
+modules import each other without cycles, uav_marl never imports trainers, and no function in trainers/
+is over 80 lines."""
 
 from __future__ import annotations
 
@@ -86,3 +87,14 @@ def test_no_import_cycles():
     for name in sorted(edges):
         if name not in state:
             visit(name, [name])
+
+
+def test_no_function_in_trainers_is_over_80_lines():
+    import ast
+
+    long = []
+    for path in sorted((ROOT / "trainers").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 80:
+                long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1})")
+    assert not long, f"functions over 80 lines: {long}"
