@@ -497,3 +497,17 @@ def test_a_full_disk_is_one_line_naming_enospc_and_the_previous_checkpoint_stays
                    f"the previous checkpoint.pt is intact"), err
     assert (tmp_path / "checkpoint.pt").read_bytes() == previous and not list(tmp_path.glob("*.tmp"))
     assert load_checkpoint(tmp_path)["loop"]["update"] == update
+
+
+def test_holding_a_directory_keeps_a_sigterm_handler_the_program_set(tmp_path, monkeypatch):
+    from trainers.rundir import hold_directory
+
+    def program_handler(signum, frame):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(signal, "getsignal", lambda signum: program_handler)  # as uav-marl experiment sets it
+    installed = []
+    monkeypatch.setattr(signal, "signal", lambda signum, handler: installed.append(handler))
+    with hold_directory(tmp_path):
+        pass
+    assert installed == []

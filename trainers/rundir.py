@@ -4,8 +4,8 @@ its results folder) for as long as it writes there.
 The lock is ``fcntl.flock`` on ``DIR/.lock``, which holds the holder's PID. The operating system
 releases it when the holder's file is closed, also when the process is killed, so a killed run never
 leaves a stale lock behind. While a directory is held, SIGTERM unwinds the holder like Ctrl-C does
-(``finally`` blocks run) and the directory's ``*.tmp`` files, the halves of atomic writes that did
-not finish, are removed on the way out.
+(``finally`` blocks run; a SIGTERM handler the program set already is kept) and the directory's
+``*.tmp`` files, the halves of atomic writes that did not finish, are removed on the way out.
 """
 
 from __future__ import annotations
@@ -92,8 +92,10 @@ def hold_directory(directory: str | Path, what: str = "run directory") -> Iterat
 
 @contextlib.contextmanager
 def _sigterm_unwinds() -> Iterator[None]:
-    """SIGTERM raises SystemExit in the main thread (signal handlers can only be set there)."""
-    if threading.current_thread() is not threading.main_thread():
+    """SIGTERM raises SystemExit in the main thread (signal handlers can only be set there), unless
+    the program already handles SIGTERM (``uav-marl experiment`` turns it into KeyboardInterrupt)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL):
         yield
         return
 
