@@ -27,6 +27,7 @@ from hypothesis import strategies as st
 
 import uav_marl
 from trainers.cli import main as cli_main
+from trainers.experiments.store import RUN_FIELDS
 from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, ConfigError, EnvConfig, UAVSemComVector
 from uav_marl.baselines import greedy, hover, make_random
 from uav_marl.evaluation import evaluate, run_episodes
@@ -511,3 +512,85 @@ def test_holding_a_directory_keeps_a_sigterm_handler_the_program_set(tmp_path, m
     with hold_directory(tmp_path):
         pass
     assert installed == []
+
+
+# The sweep store survives damage -----------------------------------------------------------------
+@pytest.fixture
+def users_runs(tmp_path):
+    """A results folder whose runs.csv holds a row for every job of the quick 'users' experiment."""
+    from trainers.experiments import jobs, spec, store
+
+    experiment = spec.load_experiment("users", quick=True)
+    runs = tmp_path / "users" / "runs.csv"
+    runs.parent.mkdir()
+    for job in jobs.make_jobs(experiment):
+        store.append_run(runs, {"experiment": "users", "method": job.method, "x": store.fmt_x(job.x),
+                                "seed": job.seed, "config_hash": job.config_hash, "mission_time_s": 30.0 + job.seed,
+                                "mission_time_std": 1.0, "mission_time_ci95": 0.5, "success_rate": 1.0, "eta": 0.5,
+                                "quality": 0.85, "energy_j": 0.05, "train_episodes": 0, "eval_episodes": 4,
+                                "wall_s": 0.1, "finished_at": "2026-12-14T00:00:00+00:00"})
+    return experiment, runs
+
+
+def _damage_cell(runs: Path, line: int, column: str, text: str) -> str:
+    """Set one cell of runs.csv (line numbers as an editor shows them); returns the row's job hash."""
+    lines = runs.read_text().splitlines(keepends=True)
+    cells = lines[line - 1].split(",")
+    job = cells[RUN_FIELDS.index("config_hash")]
+    cells[RUN_FIELDS.index(column)] = text
+    lines[line - 1] = ",".join(cells)
+    runs.write_text("".join(lines))
+    return job
+
+
+@pytest.mark.parametrize(("column", "text", "problem"), [
+    ("mission_time_s", "abc", "mission_time_s = 'abc' is not a number"),
+    ("mission_time_s", "inf", "mission_time_s = 'inf' is not finite"),
+    ("eta", "nan", "eta = 'nan' is not finite"),
+    ("seed", "1.5", "seed = '1.5' is not an integer"),
+    ("config_hash", "", "config_hash is empty"),
+])
+def test_a_bad_runs_row_is_skipped_with_a_warning_naming_file_and_line(users_runs, column, text, problem, capsys):
+    from trainers.experiments import jobs
+    from trainers.experiments.store import RunsFileWarning, read_runs
+
+    experiment, runs = users_runs
+    job = _damage_cell(runs, 3, column, text)
+    with pytest.warns(RunsFileWarning, match=re.escape(f"{runs}:3: row skipped: {problem}")):
+        rows = read_runs(runs)
+    assert len(rows) == len(runs.read_text().splitlines()) - 2 and job not in {r["config_hash"] for r in rows}
+    with pytest.warns(RunsFileWarning):  # the sweep goes on with the other rows
+        assert cli_main(["experiment", "users", "--quick", "--out", str(runs.parents[1]), "--dry-run"]) == 0
+    assert f"pending {next(j.label for j in jobs.make_jobs(experiment) if j.config_hash == job)} " in \
+        capsys.readouterr().out  # the damaged row's job runs again, the others are done
+
+
+def test_a_damaged_runs_header_stops_the_sweep_saying_how_to_repair(users_runs, capsys):
+    experiment, runs = users_runs
+    runs.write_text(runs.read_text().replace("mission_time_s,", "mission_time,", 1))
+    before = runs.read_text()
+    assert cli_main(["experiment", "users", "--quick", "--out", str(runs.parents[1]), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and f"uav-marl experiment: {runs}: damaged header" in err
+    assert "Repair it by making that the first line" in err and runs.read_text() == before  # no job ran
+
+
+def test_a_duplicated_runs_row_counts_once(users_runs):
+    from trainers.experiments.store import RunsFileWarning, read_runs
+    from trainers.experiments.summary import summarise_experiment
+
+    experiment, runs = users_runs
+    lines = runs.read_text().splitlines(keepends=True)
+    expected = summarise_experiment(experiment, runs.parent)
+    runs.write_text("".join([*lines, lines[1]]))  # the first job appended a second time
+    with pytest.warns(RunsFileWarning, match=f"{runs}:{len(lines) + 1}: row skipped: job .* is already on line 2"):
+        assert len(read_runs(runs)) == len(lines) - 1
+        assert summarise_experiment(experiment, runs.parent) == expected
+
+
+def test_a_non_finite_result_is_not_written(tmp_path):
+    from trainers.experiments.store import append_run
+
+    with pytest.raises(ValueError, match="mission_time_s = inf is not finite"):
+        append_run(tmp_path / "runs.csv", {"config_hash": "0123456789abcdef", "mission_time_s": float("inf")})
+    assert not (tmp_path / "runs.csv").exists()

@@ -15,7 +15,7 @@ from trainers.experiments.jobs import make_jobs
 from trainers.experiments.plots import plot_experiment
 from trainers.experiments.runner import run_experiment
 from trainers.experiments.spec import EXPERIMENTS, load_experiment
-from trainers.experiments.store import read_runs, write_summary
+from trainers.experiments.store import RunsFileError, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
 from uav_marl.config import ConfigError
 
@@ -53,6 +53,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
         return 130
+    except RunsFileError as err:
+        print(f"uav-marl experiment: {err}", file=sys.stderr)
+        return 2
     finally:
         signal.signal(signal.SIGTERM, previous)
 

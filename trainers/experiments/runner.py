@@ -53,7 +53,11 @@ def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress
             failures.append((job.label, f"{type(error).__name__}: {error}"))
             print(f"job failed: {job.label}: {type(error).__name__}: {error}", file=sys.stderr)
         else:
-            append_run(runs_path, row)
+            try:
+                append_run(runs_path, row)
+            except ValueError as err:  # a non-finite result: the job counts as failed, the sweep goes on
+                failures.append((job.label, str(err)))
+                print(f"job failed: {job.label}: {err}", file=sys.stderr)
         if bar is not None:
             bar.set_postfix_str(job.label, refresh=False)
             bar.update(1)

@@ -1,5 +1,12 @@
 """The experiment's files: ``runs.csv`` (one row per finished job, appended and fsynced), the
-per-episode training histories (``histories/*.csv.gz``) and ``summary.csv``."""
+per-episode training histories (``histories/*.csv.gz``) and ``summary.csv``.
+
+runs.csv is read with a schema: a row that does not parse (a non-numeric or non-finite number, an
+empty required cell, a line cut short) is skipped with a :class:`RunsFileWarning` naming the file
+and line, and so is a second row of a job already read (a job counts once, however often it was
+appended). A header that is not :data:`RUN_FIELDS` is a :class:`RunsFileError`: every row would
+look unknown and every job would run again, so the sweep stops and says how to repair the file.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +15,7 @@ import dataclasses
 import gzip
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +24,12 @@ import numpy as np
 RUN_FIELDS = ("experiment", "method", "x", "seed", "config_hash", "mission_time_s", "mission_time_std",
               "mission_time_ci95", "success_rate", "eta", "quality", "energy_j", "train_episodes",
               "eval_episodes", "wall_s", "history", "code_version", "finished_at")
+# The schema of a runs.csv row: cells that must not be empty, integers, and numbers ("" is a missing
+# value, written for NaN, e.g. the eta of a job with no delivered data); every number must be finite.
+REQUIRED_RUN_FIELDS = ("experiment", "method", "seed", "config_hash", "finished_at")
+INTEGER_RUN_FIELDS = ("seed", "train_episodes", "eval_episodes")
+NUMBER_RUN_FIELDS = ("x", "mission_time_s", "mission_time_std", "mission_time_ci95", "success_rate", "eta",
+                     "quality", "energy_j", "wall_s")
 SUMMARY_FIELDS = ("experiment", "method", "x", "metric", "n", "mean", "std", "ci95", "ci_low", "ci_high")
 
 
@@ -68,16 +82,70 @@ def history_mission_times(path: Path) -> np.ndarray:
     return np.array([float(r[key]) for r in rows])
 
 
+class RunsFileError(ValueError):
+    """runs.csv cannot be read as a table of runs (its header is damaged)."""
+
+
+class RunsFileWarning(UserWarning):
+    """A runs.csv row was skipped (it does not parse, or repeats a job)."""
+
+
+def _row_problem(row: dict[str | None, Any]) -> str | None:
+    """Why a runs.csv row does not fit the schema, or None."""
+    if None in row:  # DictReader's key for cells beyond the header
+        return f"more cells than the {len(RUN_FIELDS)} of the header"
+    if None in row.values():  # DictReader's value for cells the line lacks
+        return f"fewer cells than the {len(RUN_FIELDS)} of the header (a line cut short)"
+    for key in REQUIRED_RUN_FIELDS:
+        if not row[key]:
+            return f"{key} is empty"
+    for key in INTEGER_RUN_FIELDS + NUMBER_RUN_FIELDS:
+        text = row[key]
+        if text == "" and key != "seed":
+            continue
+        try:
+            value = int(text) if key in INTEGER_RUN_FIELDS else float(text)
+        except ValueError:
+            return f"{key} = {text!r} is not {'an integer' if key in INTEGER_RUN_FIELDS else 'a number'}"
+        if not math.isfinite(value):
+            return f"{key} = {text!r} is not finite"
+    return None
+
+
 def read_runs(path: Path) -> list[dict[str, str]]:
-    """Rows of runs.csv; a truncated last line (an interrupted write) is dropped."""
-    if not path.exists():
+    """The valid rows of runs.csv, one per job (see the module docstring); [] if there is no file."""
+    if not path.exists() or path.stat().st_size == 0:
         return []
+    rows: list[dict[str, str]] = []
+    first_line: dict[str, int] = {}
     with path.open(newline="") as f:
-        return [row for row in csv.DictReader(f)
-                if row.get("config_hash") and row.get("finished_at") and None not in row]
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) != RUN_FIELDS:
+            raise RunsFileError(
+                f"{path}: damaged header {','.join(reader.fieldnames or ())!r}; expected {','.join(RUN_FIELDS)}. "
+                f"Repair it by making that the first line (the rows keep their columns in this order), or move "
+                f"the file away to run every job again")
+        for row in reader:
+            line = reader.line_num
+            problem = _row_problem(row)
+            job = row.get("config_hash")
+            if problem is None and job in first_line:
+                problem = f"job {job} is already on line {first_line[job]} (a job counts once)"
+            if problem is not None:
+                warnings.warn(f"{path}:{line}: row skipped: {problem}", RunsFileWarning, stacklevel=2)
+                continue
+            first_line[job] = line
+            rows.append(row)
+    return rows
 
 
 def append_run(path: Path, row: dict[str, Any]) -> None:
+    """Append one job's row and fsync; ValueError (nothing written) for an infinite number."""
+    for key in INTEGER_RUN_FIELDS + NUMBER_RUN_FIELDS:
+        value = row.get(key)
+        if isinstance(value, float) and math.isinf(value):  # NaN is written as a missing value
+            raise ValueError(f"{path}: {key} = {value} is not finite; the row of job {row.get('config_hash')} "
+                             f"is not written")
     new = not path.exists() or path.stat().st_size == 0
     if not new:
         with path.open("rb") as f:
