@@ -594,3 +594,26 @@ def test_a_non_finite_result_is_not_written(tmp_path):
     with pytest.raises(ValueError, match="mission_time_s = inf is not finite"):
         append_run(tmp_path / "runs.csv", {"config_hash": "0123456789abcdef", "mission_time_s": float("inf")})
     assert not (tmp_path / "runs.csv").exists()
+
+
+def test_a_full_disk_while_flushing_the_csv_logs_is_one_line_naming_the_file(tmp_path):
+    from trainers.checkpoint import WriteError
+    from trainers.logger import RunLogger
+
+    logger = RunLogger(tmp_path, ("channel_agent",), None, 0)
+    real = logger._episodes_fh
+
+    class FullDisk:  # the episodes.csv handle of a disk that has filled up
+        name = real.name
+
+        def flush(self):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    logger._episodes_fh = FullDisk()
+    try:
+        with pytest.raises(WriteError) as err:
+            logger.flush()
+        assert str(err.value) == f"cannot write {tmp_path / 'episodes.csv'}: No space left on device (ENOSPC)"
+    finally:
+        logger._episodes_fh = real
+        logger.close()
