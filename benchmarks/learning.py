@@ -26,6 +26,7 @@ from uav_marl.actions import best_model_scale
 from uav_marl.baselines import greedy
 from uav_marl.evaluation import mean_ci95, run_episodes
 from uav_marl.planning import Planner
+from uav_marl.vector import LAYOUTS
 
 
 def run_seed(train_values: dict, env_values: dict, seed: int, eval_episodes: int, stochastic: bool,
@@ -51,7 +52,7 @@ def run_seed(train_values: dict, env_values: dict, seed: int, eval_episodes: int
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--users", type=int, default=5, help="N (num_users)")
-    parser.add_argument("--layout", choices=("hybrid", "ep", "triple"), default="hybrid")
+    parser.add_argument("--layout", choices=tuple(LAYOUTS), default="hybrid")
     budget = parser.add_mutually_exclusive_group()
     budget.add_argument("--episodes", type=int, help="training budget in episodes (default: TrainConfig's)")
     budget.add_argument("--steps", type=int, help="training budget in env steps")

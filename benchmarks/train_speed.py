@@ -25,7 +25,7 @@ import torch
 from trainers.config import TrainConfig, apply_set_options, build_configs
 from trainers.loop import build_learners, derived_seeds, train
 from uav_marl.config import EnvConfig
-from uav_marl.vector import UAVSemComVector
+from uav_marl.vector import LAYOUTS, UAVSemComVector
 
 
 def rollout_only(train_config: TrainConfig, env_config: EnvConfig, slots: int) -> float:
@@ -48,7 +48,7 @@ def rollout_only(train_config: TrainConfig, env_config: EnvConfig, slots: int) -
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--layout", choices=("hybrid", "ep", "triple"), default="hybrid")
+    parser.add_argument("--layout", choices=tuple(LAYOUTS), default="hybrid")
     parser.add_argument("--updates", type=int, default=60, help="PPO updates to time (default 60)")
     parser.add_argument("--tracemalloc", action="store_true", help="also report the peak of Python allocations")
     parser.add_argument("--set", action="append", default=[], metavar="train.FIELD=VALUE",
