@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from uav_marl.baselines import BASELINES
 from uav_marl.config import EnvConfig, from_mapping, load_yaml, parse_set_option
 from uav_marl.evaluation import evaluate, format_summary
-from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, Planner, PlannerConfig
+from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, make_planner
 from uav_marl.vector import LAYOUTS
 
 
@@ -47,7 +47,7 @@ def baseline_main(argv: Sequence[str]) -> int:
         parser.error("--objective, --sic-order, --trajectory and --enumeration-limit apply to the planner only")
     config = env_config_from_args(args.config, args.set)
     try:
-        policy = Planner(PlannerConfig(**options)) if options else BASELINES[args.name](args.seed)
+        policy = make_planner(args.seed, **options) if options else BASELINES[args.name](args.seed)
     except ValueError as err:
         parser.error(str(err))
     report = evaluate(policy, config, args.layout, args.episodes, args.seed, references={})

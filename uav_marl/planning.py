@@ -175,8 +175,10 @@ class PlannerConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not allowed; expected one of "
                                  f"{', '.join(allowed)}")
-        if self.enumeration_limit < 1 or self.grid_points < 2 or self.rollout_every < 1 or self.rollout_samples < 1:
-            raise ValueError("enumeration_limit, rollout_every and rollout_samples must be >= 1, grid_points >= 2")
+        for name, smallest in (("enumeration_limit", 1), ("grid_points", 2), ("rollout_every", 1),
+                               ("rollout_samples", 1)):
+            if getattr(self, name) < smallest:
+                raise ValueError(f"{name}: {getattr(self, name)} is out of range; allowed [{smallest}, inf)")
 
 
 class Planner:
