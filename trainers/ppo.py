@@ -25,6 +25,7 @@ final_obs)``, ``update(next_obs, progress) -> metrics``, ``predict(obs, determin
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -133,7 +134,9 @@ def _log_tanh_jacobian(u: torch.Tensor) -> torch.Tensor:
     return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
 
 
+@functools.cache
 def _gauss_hermite(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """32-point Gauss-Hermite nodes and weights, computed once per dtype (entropy runs per minibatch)."""
     nodes, weights = np.polynomial.hermite.hermgauss(32)
     return torch.as_tensor(nodes, dtype=dtype), torch.as_tensor(weights, dtype=dtype)
 
