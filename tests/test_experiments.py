@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from trainers.experiments import cli, jobs, runner, spec, store
@@ -119,11 +120,18 @@ def test_spec_schema_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None
 
 
 def test_full_specs_load_with_paper_settings() -> None:
+    from trainers.config import TrainConfig
+
     users = spec.load_experiment("users")
-    assert users.spec.sweep_values == (4, 5, 6, 7, 8) and users.spec.seeds >= 3
+    assert users.spec.sweep_values == (4, 5, 6, 7, 8, 12, 16) and users.spec.seeds >= 5
     assert users.env.data_bits == 100e6 and users.env.quality_weight == 0.5
+    budgets = {(j.method, j.x): j.train_episodes for j in jobs.make_jobs(users) if j.method in spec.RL_METHODS}
+    assert budgets[("hybrid", 16)] == 5000 and budgets[("hybrid_long", 8)] == TrainConfig().episodes
+    assert ("hybrid_long", 16) not in budgets  # long_values: the paper's N only
+    long_job = next(j for j in jobs.make_jobs(users) if j.method == "hybrid_long")
+    assert long_job.train["layout"] == "hybrid" and long_job.train["episodes"] == TrainConfig().episodes
     datasize = spec.load_experiment("datasize")
-    assert datasize.env_at(150).data_bits == 150e6 and datasize.env.num_users == 8
+    assert datasize.env_at(200).data_bits == 200e6 and datasize.env.num_users == 8
     training = spec.load_experiment("training")
     assert training.spec.train_episodes == 5000 and training.env.num_users == 5
     lam = spec.load_experiment("lambda")
@@ -148,18 +156,56 @@ def test_claim_verdicts_on_synthetic_runs() -> None:
                                  "success_rate": "1.0"} for s, d in enumerate(noise)]
                 for m, by_n in times.items() for n, t in by_n.items()}
 
-    paper_like = runs_for({"hybrid": {n: 30 + n for n in range(4, 9)},
-                           "ep": {n: 30 + n + (0 if n <= 5 else 5) for n in range(4, 9)},
-                           "triple": {n: 40 + n + (60 if n == 8 else 0) for n in range(4, 9)}})
-    verdicts = [c.verdict for c in claims.users_claims(experiment, paper_like)]
-    assert verdicts == ["holds", "holds", "holds"]
+    # Ns beyond the paper's (12) are reported, not judged: Triple's 30 s there changes no verdict.
+    paper_like = runs_for({"hybrid": {n: 30 + n for n in (4, 5, 6, 7, 8, 12)},
+                           "ep": {n: 30 + n + (0 if n <= 5 else 5) for n in (4, 5, 6, 7, 8, 12)},
+                           "triple": {**{n: 40 + n + (60 if n == 8 else 0) for n in range(4, 9)}, 12: 30},
+                           "planner": {n: (30 + n) / 1.04 for n in (4, 5, 6, 7, 8, 12)}})
+    verdicts = {c.text: c.verdict for c in claims.users_claims(experiment, paper_like)}
+    assert list(verdicts.values())[:4] == ["holds", "holds", "partly", "holds"]
+    assert verdicts["Hybrid Action is within 5% of the planner at every N"] == "holds"
+    assert verdicts["EP is within 5% of the planner at every N"] == "partly"  # 5 s behind from N = 6
+    assert verdicts["Hybrid Action (default budget) is within 5% of the planner at every N"] == "not run"
     ep_best = runs_for({"hybrid": {n: 40 + n for n in range(4, 9)}, "ep": {n: 30 + n for n in range(4, 9)},
                         "triple": {n: 45 + n for n in range(4, 9)}})
-    verdicts = [c.verdict for c in claims.users_claims(experiment, ep_best)]
-    assert verdicts == ["does not hold", "does not hold", "partly"]
+    verdicts = [c.verdict for c in claims.users_claims(experiment, ep_best)][:4]
+    assert verdicts == ["does not hold", "does not hold", "does not hold", "partly"]
 
 
 def test_report_says_what_was_not_run(tmp_path: Path) -> None:
     assert cli.main(["report", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "claims.md").read_text()
-    assert text.count("**not run**") == 6 and "## Measured points" in text
+    from trainers.experiments.claims import evaluate_claims
+
+    claims = evaluate_claims(tmp_path)
+    assert len(claims) >= 10 and all(c.verdict == "not run" for c in claims)
+    assert text.count("**not run**") == len(claims) and "## Measured points" in text
+
+
+def test_episode_wall_times_take_the_update_that_counted_each_episode() -> None:
+    updates = [{"global_step": 100, "wall_time_s": 1.5}, {"global_step": 200, "wall_time_s": 4.0}]
+    # An episode that ends at step 100 is counted by the first update; one at 101..200 by the second.
+    wall = jobs.episode_wall_times(np.array([40, 100, 101, 200]), updates)
+    assert wall.tolist() == [1.5, 1.5, 4.0, 4.0]
+
+
+def test_training_curves_time_to_planner(tmp_path: Path) -> None:
+    from trainers.experiments import summary
+
+    experiment = spec.load_experiment("training", methods=["hybrid", "planner"], seeds=2, curve_bin_episodes=2)
+    grouped = {("planner", None): [{"seed": "0", "mission_time_s": "20"}, {"seed": "1", "mission_time_s": "20"}]}
+    # Seed 0's bins: 40, 30, 21 (<= 1.05 * 20 from the third bin on); seed 1 never gets there.
+    curves = {0: [40, 40, 30, 30, 21, 21], 1: [40, 40, 30, 30, 25, 25]}
+    grouped[("hybrid", None)] = []
+    for seed, times in curves.items():
+        rows = [{"episode": i, "global_step": 10 * (i + 1), "mission_time_s": t, "wall_time_s": 0.5 * (i + 1)}
+                for i, t in enumerate(times)]
+        store.write_history(tmp_path / f"h{seed}.csv", rows)
+        grouped[("hybrid", None)].append({"seed": str(seed), "history": f"h{seed}.csv"})
+    rows = summary._curve_rows(experiment, grouped, tmp_path)
+    by_metric = {(r["metric"], r["x"]): r for r in rows if r["method"] == "hybrid"}
+    assert by_metric[("train_mission_time_s", "6")]["mean"] == pytest.approx(23.0)
+    assert by_metric[("train_global_step", "4")]["mean"] == pytest.approx(40.0)  # a bin's last episode
+    assert by_metric[("reached_planner_5pct", "")]["mean"] == pytest.approx(0.5)
+    assert by_metric[("global_step_to_planner_5pct", "")]["mean"] == pytest.approx(60.0)
+    assert by_metric[("wall_time_s_to_planner_5pct", "")]["n"] == 1

@@ -24,13 +24,13 @@ def test_package_data_globs_cover_every_config_file():
 
 def test_experiment_specs_find_their_packaged_train_configs():
     """A missing train_config file silently means the TrainConfig defaults, so check each exists."""
-    from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, load_experiment
+    from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, layout_of, load_experiment
 
     for name in EXPERIMENTS:
         spec = load_experiment(name).spec
         assert (CONFIG_DIR / spec.env_config).is_file(), name
         for method in set(spec.methods) & set(RL_METHODS):
-            assert (CONFIG_DIR / spec.train_config.format(method=method)).is_file(), (name, method)
+            assert (CONFIG_DIR / spec.train_config.format(method=layout_of(method))).is_file(), (name, method)
 
 
 def _module_imports() -> dict[str, set[str]]:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment, train_config_class
+from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment, layout_of, train_config_class
 from trainers.experiments.store import fmt_x, history_rows, write_history
 from uav_marl import physics
 from uav_marl.actions import best_model_scale
@@ -77,13 +77,13 @@ def make_jobs(experiment: Experiment) -> list[Job]:
     jobs = []
     for method in spec_.methods:
         seeds = [0] if method in REFERENCE_METHODS else range(spec_.seeds)
-        for x in experiment.settings():
+        episodes = experiment.train_episodes(method) if method in RL_METHODS else 0
+        for x in experiment.method_settings(method):
             env = as_dict(experiment.env_at(x))
             for seed in seeds:
-                train = resolved_train_config(experiment.train_values(method), method, seed,
-                                              spec_.train_episodes) if method in RL_METHODS else {}
-                jobs.append(Job(spec_.name, method, x, seed, env, spec_.train_episodes, spec_.eval_episodes,
-                                train))
+                train = resolved_train_config(experiment.train_values(method), layout_of(method), seed,
+                                              episodes) if method in RL_METHODS else {}
+                jobs.append(Job(spec_.name, method, x, seed, env, episodes, spec_.eval_episodes, train))
 
     def cost(job: Job) -> tuple:
         learner = job.method in RL_METHODS
@@ -92,10 +92,10 @@ def make_jobs(experiment: Experiment) -> list[Job]:
     return sorted(jobs, key=cost)
 
 
-def resolved_train_config(values: dict[str, Any], method: str, seed: int, episodes: int) -> dict[str, Any]:
+def resolved_train_config(values: dict[str, Any], layout: str, seed: int, episodes: int) -> dict[str, Any]:
     """The full TrainConfig of a learner job as a plain dict (so equal settings hash equally,
     whichever file or override they came from); the raw values if the trainer is not installed."""
-    values = {**values, "layout": method, "seed": seed, "episodes": episodes, "steps": None}
+    values = {**values, "layout": layout, "seed": seed, "episodes": episodes, "steps": None}
     try:
         cls = train_config_class()
     except ConfigError:
@@ -137,7 +137,7 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
                 path = out_dir / "histories" / f"{job.stem}.csv.gz"
                 write_history(path, history)
                 row["history"] = str(path.relative_to(out_dir))
-            layout = job.method
+            layout = layout_of(job.method)
         else:
             policy, layout = BASELINES[job.method](job.seed), "hybrid"
         result = run_episodes(policy, env, layout, job.eval_episodes, job.eval_seed)
@@ -173,4 +173,16 @@ def _train(job: Job, env: EnvConfig, run_dir: Path) -> tuple[Any, list[dict[str,
     config = from_mapping(train_config_class(), job.train)
     # The run directory is named by the job's hash: an interrupted job resumes from its checkpoint.
     result = train(config, env, out_dir=run_dir, resume=True, progress=False)
-    return result.policy(deterministic=True), history_rows(result.history)
+    history = dict(result.history)
+    history["wall_time_s"] = episode_wall_times(history["global_step"], result.updates)
+    return result.policy(deterministic=True), history_rows(history)
+
+
+def episode_wall_times(episode_steps: np.ndarray, updates: list[dict[str, Any]]) -> np.ndarray:
+    """Training wall-clock seconds at which each episode was counted: the wall_time_s of the first
+    update whose global_step reaches the episode's (episodes finish in a rollout and are counted at
+    the update that follows it; resumed runs carry their earlier wall time)."""
+    update_steps = np.array([u["global_step"] for u in updates], dtype=np.int64)
+    update_wall = np.array([u["wall_time_s"] for u in updates], dtype=float)
+    index = np.searchsorted(update_steps, np.asarray(episode_steps, dtype=np.int64), side="left")
+    return update_wall[np.minimum(index, update_wall.size - 1)] if update_wall.size else np.zeros(len(index))

@@ -24,6 +24,9 @@ STYLES = {
     "random": {"color": "tab:purple", "marker": "v", "linestyle": ":"},
     "lower_bound": {"color": "black", "marker": "", "linestyle": "--"},
     "analytic": {"color": "black", "marker": "", "linestyle": "--"},
+    "hybrid_long": {"color": "darkred", "marker": "o", "markerfacecolor": "white", "linestyle": "-"},
+    "ep_long": {"color": "navy", "marker": "s", "markerfacecolor": "white", "linestyle": "-"},
+    "triple_long": {"color": "darkgreen", "marker": "^", "markerfacecolor": "white", "linestyle": "-"},
 }
 
 
@@ -58,15 +61,21 @@ def plot_experiment(experiment: Experiment, rows: list[dict[str, Any]], path: Pa
     import matplotlib.pyplot as plt
 
     spec_ = experiment.spec
-    fig, ax = plt.subplots(figsize=(6.4, 5.6 if spec_.kind == "lambda" else 4.6), dpi=120)
-    if spec_.kind == "sweep":
-        _plot_sweep(ax, experiment, rows, runs or {})
-    elif spec_.kind == "lambda":
-        _plot_lambda(ax, experiment, rows)
+    title = f"{spec_.figure}: {spec_.title}" if spec_.figure else spec_.title
+    if spec_.kind == "training":
+        fig, axes = plt.subplots(1, len(CURVE_AXES), figsize=(15.0, 4.8), dpi=120, sharey=True)
+        _plot_training(axes, experiment, rows)
+        fig.suptitle(title, fontsize=10)
     else:
-        _plot_training(ax, experiment, rows)
-    ax.set_title(f"{spec_.figure}: {spec_.title}" if spec_.figure else spec_.title, fontsize=10)
-    ax.grid(True, alpha=0.3)
+        fig, ax = plt.subplots(figsize=(6.4, 5.6 if spec_.kind == "lambda" else 4.6), dpi=120)
+        if spec_.kind == "sweep":
+            _plot_sweep(ax, experiment, rows, runs or {})
+        else:
+            _plot_lambda(ax, experiment, rows)
+        ax.set_title(title, fontsize=10)
+        axes = [ax]
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
     fig.text(0.99, 0.01, _footnote(experiment, rows), ha="right", va="bottom", fontsize=6.5, color="0.35")
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -79,7 +88,8 @@ def _footnote(experiment: Experiment, rows: list[dict[str, Any]]) -> str:
                     and r["metric"] == "mission_time_s"})
     seed_text = "/".join(str(s) for s in seeds) if seeds else "0"
     learners = [m for m in experiment.spec.methods if m in RL_METHODS]
-    budget = f", {experiment.spec.train_episodes} training episodes" if learners else ""
+    budgets = sorted({experiment.train_episodes(m) for m in learners})
+    budget = f", {'/'.join(map(str, budgets))} training episodes" if learners else ""
     return (f"mean and 95% CI over {seed_text} seeds{budget}, {experiment.spec.eval_episodes} "
             f"evaluation episodes per seed")
 
@@ -179,24 +189,55 @@ def _plot_lambda(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) ->
               bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
 
 
-def _plot_training(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) -> None:
+#: The training figure's panels: the curve's x axis (a summary metric; '' for the episode) and label.
+CURVE_AXES = (("", "Episode"), ("train_global_step", "Env steps (slots summed over copies)"),
+              ("train_wall_time_s", "Training wall-clock time (s, one core)"))
+
+
+def _plot_training(axes: Any, experiment: Experiment, rows: list[dict[str, Any]]) -> None:
+    """Mission time during training against episodes, env steps and wall-clock seconds (mean and
+    CI over seeds per bin of curve_bin_episodes), with the baselines' evaluations as lines; the
+    legend of the last panel gives the steps and seconds each learner needed to come within 5% of
+    the planner."""
     spec_ = experiment.spec
-    for method in spec_.methods:
-        if method in RL_METHODS:
-            x, mean, half = _series(rows, method, "train_mission_time_s")
-            if x.size:
-                _line(ax, x, mean, half, method, marker="", clip=(0.0, experiment.env.max_time_s))
-        else:
-            value = next((r for r in rows if r["method"] == method and r["metric"] == "mission_time_s"), None)
-            if value is not None:
-                suffix = "" if method in REFERENCE_METHODS else " (evaluation)"
-                ax.axhline(value["mean"], label=f"{LABELS.get(method, method)}{suffix}",
-                           color=STYLES[method]["color"], linestyle=STYLES[method].get("linestyle", "--"),
-                           linewidth=1.2)
-    ax.axhline(experiment.env.max_time_s, color="0.5", linestyle=":", linewidth=1,
-               label=f"$T_{{max}}$ = {experiment.env.max_time_s:g} s")
-    ax.set_xlabel(f"Episode (mean of each {spec_.curve_bin_episodes})")
-    ax.set_ylabel("Mission time (s)")
-    ax.set_xlim(0, spec_.train_episodes)
-    ax.set_ylim(0, experiment.env.max_time_s * 1.08)
-    ax.legend(fontsize=8, loc="upper right")
+    t_max = experiment.env.max_time_s
+    for ax, (x_metric, x_label) in zip(axes, CURVE_AXES, strict=True):
+        for method in spec_.methods:
+            if method in RL_METHODS:
+                episodes, mean, half = _series(rows, method, "train_mission_time_s")
+                if not episodes.size:
+                    continue
+                x = episodes if not x_metric else _series(rows, method, x_metric)[1]
+                label = LABELS.get(method, method)
+                if x_metric == "train_wall_time_s":
+                    label += _time_to_planner(rows, method)
+                _line(ax, x, mean, half, method, label=label, marker="", clip=(0.0, t_max))
+            else:
+                value = next((r for r in rows if r["method"] == method and r["metric"] == "mission_time_s"), None)
+                if value is not None:
+                    suffix = "" if method in REFERENCE_METHODS else " (evaluation)"
+                    ax.axhline(value["mean"], label=f"{LABELS.get(method, method)}{suffix}",
+                               color=STYLES[method]["color"], linestyle=STYLES[method].get("linestyle", "--"),
+                               linewidth=1.2)
+        ax.axhline(t_max, color="0.5", linestyle=":", linewidth=1, label=f"$T_{{max}}$ = {t_max:g} s")
+        ax.set_xlabel(f"{x_label} (mean of each {spec_.curve_bin_episodes} episodes)")
+        ax.set_xscale("log")
+        ax.set_ylim(0, t_max * 1.08)
+    axes[0].set_ylabel("Mission time during training (s)")
+    axes[0].legend(fontsize=7, loc="lower left")
+    axes[-1].legend(fontsize=6.5, loc="lower left", title="to within 5% of the planner: seeds, mean steps and s",
+                    title_fontsize=6.5)
+
+
+def _time_to_planner(rows: list[dict[str, Any]], method: str) -> str:
+    def metric(name: str) -> dict[str, Any] | None:
+        return next((r for r in rows if r["method"] == method and r["metric"] == name), None)
+
+    reached, steps, wall = metric("reached_planner_5pct"), metric("global_step_to_planner_5pct"), \
+        metric("wall_time_s_to_planner_5pct")
+    if reached is None:
+        return ""
+    share = f"{reached['mean']:.0%} of seeds"
+    if steps is None or wall is None:
+        return f": {share}"
+    return f": {share}, {steps['mean']:.3g} steps, {wall['mean']:.0f} s"

@@ -17,15 +17,27 @@ from uav_marl.vector import LAYOUTS
 EXPERIMENT_DIR = CONFIG_DIR / "experiments"
 EXPERIMENTS = ("users", "datasize", "lambda", "training")
 
-# One learner method per agent layout (the method is trained on the layout of its name).
-RL_METHODS = tuple(LAYOUTS)
+# One learner method per agent layout (the method is trained on the layout of its name, with the
+# spec's train_episodes), and one more per layout with the suffix LONG_SUFFIX, trained with the
+# spec's long_train_episodes (by default TrainConfig's budget): the paper's budget and "converged".
+LONG_SUFFIX = "_long"
+PAPER_BUDGET_METHODS = tuple(LAYOUTS)
+LONG_BUDGET_METHODS = tuple(f"{layout}{LONG_SUFFIX}" for layout in LAYOUTS)
+RL_METHODS = PAPER_BUDGET_METHODS + LONG_BUDGET_METHODS
 BASELINE_METHODS = tuple(sorted(BASELINES))
 REFERENCE_METHODS = ("lower_bound", "analytic")
 METHODS = RL_METHODS + BASELINE_METHODS + REFERENCE_METHODS
 LABELS = {
     "hybrid": "Hybrid Action", "ep": "EP", "triple": "Triple PPO", "greedy": "Greedy (centroid)", "planner": "Planner",
     "hover": "Hover", "random": "Random", "lower_bound": "Lower bound", "analytic": "Analytic optimum",
+    "hybrid_long": "Hybrid Action (default budget)", "ep_long": "EP (default budget)",
+    "triple_long": "Triple PPO (default budget)",
 }
+
+
+def layout_of(method: str) -> str:
+    """The agent layout a learner method trains ('hybrid_long' trains 'hybrid')."""
+    return method.removesuffix(LONG_SUFFIX)
 
 
 @dataclass(frozen=True)
@@ -46,6 +58,11 @@ class ExperimentSpec:
     methods: tuple[str, ...] = spec(("greedy",), "methods compared", choices=METHODS)
     seeds: int = spec(3, "seeds per (method, setting); reference methods need only one", low=1, high=1000)
     train_episodes: int = spec(1000, "training budget of each learner, in episodes", low=1)
+    long_train_episodes: int = spec(0, "training budget of the *_long learners, in episodes; 0: the "
+                                    "TrainConfig default (`uav-marl train` with no flags)", low=0)
+    long_values: tuple[float, ...] = spec((), "sweeps: the settings at which the *_long learners run "
+                                          "(values not in sweep_values are skipped, so an override of "
+                                          "sweep_values keeps the spec valid); [] for all", length=None)
     eval_episodes: int = spec(100, "evaluation episodes per job", low=1)
     env_config: str = spec("default.yaml", "EnvConfig YAML (relative to the packaged uav_marl/configs/, or "
                            "absolute) that the env overrides apply to; '' for the defaults")
@@ -96,7 +113,7 @@ class Experiment:
         """TrainConfig values of one learner: its train_config file, then the spec's train overrides."""
         values: dict[str, Any] = {}
         if self.spec.train_config:
-            path = CONFIG_DIR / self.spec.train_config.format(method=method)
+            path = CONFIG_DIR / self.spec.train_config.format(method=layout_of(method))
             if path.exists():
                 from trainers.config import load_train_yaml
 
@@ -108,6 +125,20 @@ class Experiment:
 
     def settings(self) -> list[float | None]:
         return list(self.spec.sweep_values) if self.spec.kind != "training" else [None]
+
+    def method_settings(self, method: str) -> list[float | None]:
+        """The settings at which ``method`` runs (the *_long learners: long_values if given)."""
+        if method in LONG_BUDGET_METHODS and self.spec.long_values:
+            return [x for x in self.settings() if x in self.spec.long_values]
+        return self.settings()
+
+    def train_episodes(self, method: str) -> int:
+        """A learner's training budget: train_episodes, or long_train_episodes for *_long methods."""
+        if method not in LONG_BUDGET_METHODS:
+            return self.spec.train_episodes
+        if self.spec.long_train_episodes:
+            return self.spec.long_train_episodes
+        return train_config_class().episodes
 
 
 def _merge(base: dict, profile: dict) -> dict:

@@ -70,16 +70,17 @@ def _open_text(path: Path, mode: str) -> Any:
     return gzip.open(path, mode + "t", newline="") if gz else path.open(mode, newline="")
 
 
-def history_mission_times(path: Path) -> np.ndarray:
-    """Per-episode mission times of a history CSV (.csv or .csv.gz), in episode order."""
+def history_columns(path: Path, columns: tuple[str, ...] = ("mission_time_s",)) -> dict[str, np.ndarray]:
+    """Per-episode columns of a history CSV (.csv or .csv.gz), in episode order (float arrays).
+    ValueError naming the file if a column is missing."""
     with _open_text(Path(path), "r") as f:
         rows = list(csv.DictReader(f))
-    key = next((k for k in ("mission_time_s", "mission_time", "episode_time_s") if rows and k in rows[0]), None)
-    if key is None:
-        raise ValueError(f"{path}: no mission_time_s column")
+    missing = [c for c in columns if not rows or c not in rows[0]]
+    if missing:
+        raise ValueError(f"{path}: no {', '.join(missing)} column")
     if "episode" in rows[0]:
         rows.sort(key=lambda r: float(r["episode"]))
-    return np.array([float(r[key]) for r in rows])
+    return {c: np.array([float(r[c]) for r in rows]) for c in columns}
 
 
 class RunsFileError(ValueError):

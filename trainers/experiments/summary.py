@@ -11,7 +11,7 @@ import numpy as np
 
 from trainers.experiments.jobs import make_jobs
 from trainers.experiments.spec import Experiment
-from trainers.experiments.store import fmt_x, history_mission_times, read_runs, to_float
+from trainers.experiments.store import fmt_x, history_columns, read_runs, to_float
 from uav_marl.stats import sample_stats
 
 METRICS = ("mission_time_s", "success_rate", "eta", "quality", "energy_j")
@@ -54,21 +54,46 @@ def _summary_row(name: str, method: str, x: float | None, metric: str, s: dict[s
             "ci_low": s["mean"] - s["ci95"], "ci_high": s["mean"] + s["ci95"]}
 
 
+#: Training curves: a learner is "within 5% of the planner" once a bin's mean training mission
+#: time is at most this factor times the planner's evaluation mean at the same setting.
+PLANNER_FACTOR = 1.05
+CURVE_COLUMNS = ("mission_time_s", "global_step", "wall_time_s")
+
+
 def _curve_rows(experiment: Experiment, grouped: dict, out_dir: Path) -> list[dict[str, Any]]:
-    """Training curves: mission time per bin of episodes, mean and CI over seeds (x = last episode)."""
+    """Training curves: per bin of episodes (x = its last episode) the mean and CI over seeds of the
+    mission time, the env steps and the training wall-clock seconds at the bin's end; and per
+    learner the env steps and wall seconds at which a seed's curve first comes within
+    PLANNER_FACTOR of the planner (x empty; seeds that never do are left out, the fraction that
+    does is metric 'reached_planner_5pct')."""
     width = experiment.spec.curve_bin_episodes
+    planner = [to_float(r["mission_time_s"]) for r in grouped.get(("planner", None), [])]
+    target = PLANNER_FACTOR * float(np.mean(planner)) if planner else None
     out = []
     for method in experiment.spec.methods:
-        curves = [history_mission_times(out_dir / r["history"]) for r in grouped.get((method, None), [])
-                  if r.get("history")]
-        if not curves:
+        histories = [history_columns(out_dir / r["history"], CURVE_COLUMNS)
+                     for r in grouped.get((method, None), []) if r.get("history")]
+        if not histories:
             continue
-        length = min(c.size for c in curves)
+        length = min(h["mission_time_s"].size for h in histories)
         bins = max(1, length // width)
-        binned = np.stack([c[:bins * width].reshape(bins, -1).mean(axis=1) if length >= width
-                           else c[:length].mean(keepdims=True) for c in curves])
-        for b in range(binned.shape[1]):
-            episode = min((b + 1) * width, length)
-            out.append(_summary_row(experiment.spec.name, method, float(episode), "train_mission_time_s",
-                                    sample_stats(binned[:, b])))
+        used = bins * width if length >= width else length
+        binned = {c: np.stack([h[c][:used].reshape(bins, -1).mean(axis=1) if c == "mission_time_s"
+                               else h[c][:used].reshape(bins, -1)[:, -1] for h in histories])
+                  for c in CURVE_COLUMNS}
+        for b in range(bins):
+            episode = float(min((b + 1) * width, length))
+            for column in CURVE_COLUMNS:
+                out.append(_summary_row(experiment.spec.name, method, episode, f"train_{column}",
+                                        sample_stats(binned[column][:, b])))
+        if target is not None:
+            reached = [np.flatnonzero(curve <= target) for curve in binned["mission_time_s"]]
+            firsts = [(seed, hits[0]) for seed, hits in enumerate(reached) if hits.size]
+            out.append(_summary_row(experiment.spec.name, method, None, "reached_planner_5pct",
+                                    sample_stats([float(hits.size > 0) for hits in reached])))
+            for column in ("global_step", "wall_time_s"):
+                values = [binned[column][seed, first] for seed, first in firsts]
+                if values:
+                    out.append(_summary_row(experiment.spec.name, method, None, f"{column}_to_planner_5pct",
+                                            sample_stats(values)))
     return out

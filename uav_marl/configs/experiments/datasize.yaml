@@ -1,15 +1,16 @@
 # Fig. 5b: mission time vs data size per user (N = 8, lambda 0.5).
-# Near 200 Mb a greedy UAV already needs ~95 s of the 100 s T_max, so the sweep stops at 150 Mb.
+# 200 Mb goes beyond the paper's 150 Mb: greedy needs ~95 s of the 100 s T_max there, the planner less.
 figure: Fig. 5b
 title: Mission time vs data size per user (N = 8, lambda = 0.5)
 kind: sweep
 sweep_field: data_bits
-sweep_values: [25, 50, 100, 150]  # 100 Mb is Fig. 4's N = 8 point (its runs are reused)
+sweep_values: [25, 50, 100, 150, 200]  # 100 Mb is Fig. 4's N = 8 point (its runs are reused)
 sweep_scale: 1.0e+6  # display values in Mb, field in bits
 sweep_label: Data size per user (Mb)
-methods: [hybrid, ep, triple, greedy, hover, lower_bound]
-seeds: 3
+methods: [hybrid, ep, triple, hybrid_long, planner, greedy, hover, lower_bound]
+seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
+long_values: [100, 150, 200]  # hybrid_long (TrainConfig's default budget) where the data makes the task hard
 eval_episodes: 100
 env_config: default.yaml
 env:
@@ -32,6 +33,8 @@ quick:
     update_epochs: 1
     hidden_sizes: [16]
   sweep_values: [25, 150]
+  long_values: [150]
   seeds: 2
   train_episodes: 4
+  long_train_episodes: 6
   eval_episodes: 4

@@ -7,8 +7,8 @@ kind: lambda
 sweep_field: quality_weight
 sweep_values: [0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0]  # 0.5 is Fig. 4's N = 5 point (reused)
 sweep_label: Importance factor lambda
-methods: [hybrid, analytic]
-seeds: 3
+methods: [hybrid, hybrid_long, analytic]
+seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
 env_config: default.yaml
@@ -34,4 +34,5 @@ quick:
   sweep_values: [0.0, 0.5, 1.0]
   seeds: 2
   train_episodes: 4
+  long_train_episodes: 6
   eval_episodes: 4

@@ -3,8 +3,8 @@
 figure: Fig. 6
 title: Training curves (N = 5, 100 Mb, lambda = 0.5)
 kind: training
-methods: [hybrid, ep, triple, greedy, lower_bound]
-seeds: 3
+methods: [hybrid, ep, triple, hybrid_long, planner, greedy, lower_bound]
+seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
 eval_episodes: 100
 curve_bin_episodes: 100
@@ -31,5 +31,6 @@ quick:
     hidden_sizes: [16]
   seeds: 2
   train_episodes: 4
+  long_train_episodes: 6
   eval_episodes: 4
   curve_bin_episodes: 2

@@ -5,11 +5,12 @@ figure: Fig. 4
 title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
 kind: sweep
 sweep_field: num_users
-sweep_values: [4, 5, 6, 7, 8]
+sweep_values: [4, 5, 6, 7, 8, 12, 16]  # 12 and 16 go beyond the paper (the planner's channels are heuristic there)
 sweep_label: Number of users N
-methods: [hybrid, ep, triple, greedy, hover, lower_bound]
-seeds: 3
+methods: [hybrid, ep, triple, hybrid_long, planner, greedy, hover, lower_bound]
+seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
+long_values: [4, 5, 6, 7, 8]  # hybrid_long (TrainConfig's default budget) at the paper's N only: at N = 12, 16 it alone would take ~1 h
 eval_episodes: 100
 env_config: default.yaml
 env:
@@ -32,6 +33,8 @@ quick:
     update_epochs: 1
     hidden_sizes: [16]
   sweep_values: [4, 8]
+  long_values: [4]
   seeds: 2
   train_episodes: 4
+  long_train_episodes: 6
   eval_episodes: 4
