@@ -298,7 +298,12 @@ def test_per_user_channel_head_scores_each_pair_with_one_shared_scorer():
     rows = obs[:, cnr].reshape(4, n, m)
     swapped[:, cnr] = rows[:, [1, 0, 2]].reshape(4, n * m)
     features = actor.body(obs)
-    assert torch.allclose(actor._pair_logits(swapped, features)[:, [1, 0, 2]], actor._pair_logits(obs, features))
+    assert torch.allclose(actor._pair_logits(actor.pair_features(swapped), features)[:, [1, 0, 2]],
+                          actor._pair_logits(actor.pair_features(obs), features))
+    # The update computes the pair features once for the whole rollout: a minibatch's rows of them must
+    # be exactly the features of the minibatch's observations.
+    rows = torch.tensor([3, 0, 2])
+    assert torch.equal(actor.pair_features(obs)[rows], actor.pair_features(obs[rows]))
 
 
 def test_per_user_channel_head_refuses_other_action_spaces():
@@ -306,3 +311,28 @@ def test_per_user_channel_head_refuses_other_action_spaces():
         Actor(10, spaces.Discrete(27), TrainConfig(), (3, 2))
     with pytest.raises(ValueError, match="per_user"):
         Actor(10, spaces.MultiDiscrete([3, 3]), TrainConfig(), (3, 2))
+
+
+def test_foreach_adam_gives_the_parameters_of_the_per_tensor_loop_bit_for_bit():
+    """The learners' Adam runs foreach (one multi-tensor kernel per step; torch's CPU default is a Python
+    loop over the parameters) because it computes the same numbers: a seeded run must not change."""
+    n, m = 3, 2
+    obs_space = spaces.Box(0, 1, (n + n * m + 1,), np.float32)
+    config = TrainConfig(num_envs=8, rollout_steps=4, num_minibatches=2, hidden_sizes=(16,))
+    learners = []
+    for foreach in (True, False):
+        torch.manual_seed(0)
+        learner = PPOLearner(obs_space, spaces.MultiDiscrete([m + 1] * n), config, seed=1, user_channels=(n, m))
+        learner.optimizer = torch.optim.Adam(learner.optimizer.param_groups[0]["params"], lr=config.learning_rate,
+                                             eps=config.adam_eps, foreach=foreach)
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            for _ in range(config.rollout_steps):
+                learner.act(rng.random((8, obs_space.shape[0]), np.float32))
+                learner.observe(rng.normal(size=8), np.zeros(8, bool), np.zeros(8, bool))
+            learner.update(rng.random((8, obs_space.shape[0]), np.float32))
+        learners.append(learner)
+    fast, loop = learners
+    assert fast.optimizer.defaults["foreach"] and not loop.optimizer.defaults["foreach"]
+    for p, q in zip(fast.optimizer.param_groups[0]["params"], loop.optimizer.param_groups[0]["params"], strict=True):
+        assert torch.equal(p, q)

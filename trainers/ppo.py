@@ -37,7 +37,7 @@ from torch import nn
 from trainers.config import TrainConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor._pair_logits)
+PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor.pair_features)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -211,10 +211,13 @@ class Actor(nn.Module):
             self.pair_body, pair_width = mlp(width + PAIR_FEATURES, (32,), config.activation)
             self.head = layer_init(nn.Linear(pair_width, 1), 0.01)
 
-    def forward(self, obs: torch.Tensor) -> CategoricalDist | RaggedCategoricalDist | DiagGaussianDist:
+    def forward(self, obs: torch.Tensor,
+                pairs: torch.Tensor | None = None) -> CategoricalDist | RaggedCategoricalDist | DiagGaussianDist:
+        """The policy at ``obs``; ``pairs`` are the per_user head's :meth:`pair_features` of ``obs`` if
+        the caller has them already (the update computes them once for the whole rollout)."""
         features = self.body(obs)
         if self.user_channels is not None:
-            return CategoricalDist(self._pair_logits(obs, features))
+            return CategoricalDist(self._pair_logits(self.pair_features(obs) if pairs is None else pairs, features))
         out = self.head(features)
         if self.kind == "categorical":
             return CategoricalDist(out.reshape(*out.shape[:-1], len(self.sizes), self.sizes[0]))
@@ -226,18 +229,22 @@ class Actor(nn.Module):
             log_std = self.log_std
         return DiagGaussianDist(out, log_std, squash=self.squash)
 
-    def _pair_logits(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair."""
+    def pair_features(self, obs: torch.Tensor) -> torch.Tensor:
+        """(..., N, M + 1, PAIR_FEATURES) own numbers of every (user, channel) pair of the per_user head:
+        they depend on the observation alone, not on any parameter."""
         n, m = self.user_channels
         remaining = obs[..., :n]
         cnr = obs[..., n:n + n * m].reshape(*obs.shape[:-1], n, m)
         relative = cnr - cnr.mean(-1, keepdim=True)
         channel_load = (remaining.unsqueeze(-1) * cnr).mean(-2, keepdim=True).expand_as(cnr)
         zeros = torch.zeros_like(cnr[..., :1])
-        pairs = torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
-                             torch.cat([zeros, channel_load], -1),
-                             remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
-                             torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
+        return torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
+                            torch.cat([zeros, channel_load], -1),
+                            remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
+                            torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
+
+    def _pair_logits(self, pairs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair."""
         context = features.unsqueeze(-2).unsqueeze(-2).expand(*pairs.shape[:-1], features.shape[-1])
         return self.head(self.pair_body(torch.cat([context, pairs], -1))).squeeze(-1)
 
@@ -354,7 +361,9 @@ class PPOLearner:
         if self.utility_dims:
             self.utility_critic = Critic(self.obs_dim, config, outputs=self.utility_dims)
             params += list(self.utility_critic.parameters())
-        self.optimizer = torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_eps)
+        # foreach: one multi-tensor kernel per step of the Adam update instead of a Python loop over the
+        # parameters (torch uses the loop on CPU by default); same arithmetic per element, same results.
+        self.optimizer = torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_eps, foreach=True)
         self.generator = torch.Generator().manual_seed(int(seed))
         if self.is_box:
             self._low = torch.as_tensor(action_space.low, dtype=torch.float32)
@@ -487,6 +496,8 @@ class PPOLearner:
                  "logp": logp_old.reshape(n, *logp_old.shape[2:]), "advantages": advantages.reshape(n),
                  "returns": returns.reshape(n), "values": values.reshape(n)}
         self._reset_buffer()
+        if self.actor.user_channels is not None:  # parameter-free: once per update, not per minibatch
+            batch["pairs"] = self.actor.pair_features(batch["obs"])
         if utility is not None:
             # eta changes nothing but this slot's utility, so its advantage is w_n (u_n - V_u,n(s)):
             # no bootstrapping, and none of the time and failure returns' noise (docs/training.md).
@@ -500,7 +511,7 @@ class PPOLearner:
         """The PPO loss of one minibatch (indices ``mb``) and its parts, for logging."""
         cfg = self.config
         obs = batch["obs"][mb]
-        dist = self.actor(obs)
+        dist = self.actor(obs, batch["pairs"][mb] if "pairs" in batch else None)
         entropy = dist.entropy().mean()
         if self.utility_dims:
             dim_ratio = dist.log_prob_dims(batch["actions"][mb]) - batch["logp"][mb]
