@@ -16,7 +16,9 @@ same step. Every ``rollout_steps`` slots each learner updates on its own data.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
+import sys
 import time
 from collections import deque
 from collections.abc import Mapping
@@ -68,6 +70,27 @@ def seed_everything(seed: int) -> None:
     """The one seeding block: numpy's global RNG, torch's global RNG (network initialisation)."""
     np.random.seed(seed % 2**32)  # noqa: NPY002 -- the legacy global RNG, for user code that draws from it
     torch.manual_seed(seed)
+
+
+def keep_freed_memory() -> None:
+    """Make glibc's malloc keep freed memory for reuse instead of returning it to the system
+    (Linux with glibc; elsewhere this does nothing). Called by :func:`train`; process-wide.
+
+    A PPO update allocates and frees the same few-MB tensors (the per_user head's pair activations
+    and their gradients) hundreds of times. With glibc's adaptive defaults many of them are mmapped
+    or trimmed away on free, so each reuse page-faults again: about 10^4 minor faults per update at
+    the default TrainConfig, some 9% of the training time spent in the kernel. Fixed thresholds
+    (the mmap one at the cap glibc's adaptation would reach) leave peak memory as it was and no number
+    computed changes."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # another C library (musl, ...)
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # from glibc's malloc.h
+    mallopt(m_mmap_threshold, 32 * 2**20)
+    mallopt(m_trim_threshold, 128 * 2**20)
 
 
 def build_learners(train_config: TrainConfig, env_config: EnvConfig,
@@ -344,6 +367,9 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
           stop_after_updates: int | None = None, checkpoint: dict[str, Any] | None = None) -> TrainResult:
     """Train one learner per agent of ``train_config.layout`` on ``env_config``.
 
+    For the whole process, this sets torch's intra-op threads (``torch_threads``) and glibc's malloc
+    thresholds (:func:`keep_freed_memory`).
+
     Args:
         train_config: hyperparameters and budget.
         env_config: the system (defaults if None).
@@ -361,6 +387,7 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
     env_config = env_config if env_config is not None else EnvConfig()
     out = Path(out_dir) if out_dir is not None else None
     torch.set_num_threads(cfg.torch_threads)
+    keep_freed_memory()
     if not resume:
         checkpoint = None
     elif out is None:
