@@ -209,3 +209,6 @@ def test_training_curves_time_to_planner(tmp_path: Path) -> None:
     assert by_metric[("reached_planner_5pct", "")]["mean"] == pytest.approx(0.5)
     assert by_metric[("global_step_to_planner_5pct", "")]["mean"] == pytest.approx(60.0)
     assert by_metric[("wall_time_s_to_planner_5pct", "")]["n"] == 1
+    # Within 25% (<= 25 s): seed 0 from its third bin, seed 1 (25 s) too.
+    assert by_metric[("reached_planner_25pct", "")]["mean"] == pytest.approx(1.0)
+    assert by_metric[("global_step_to_planner_25pct", "")]["mean"] == pytest.approx(60.0)

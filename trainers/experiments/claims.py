@@ -34,7 +34,7 @@ import numpy as np
 
 from trainers.experiments.spec import EXPERIMENTS, LABELS, PAPER_BUDGET_METHODS, RL_METHODS, Experiment, load_experiment
 from trainers.experiments.store import history_columns, read_summary, to_float
-from trainers.experiments.summary import matching_runs
+from trainers.experiments.summary import PLANNER_GAPS_PCT, matching_runs
 from uav_marl.stats import sample_stats
 
 #: Fig. 4 of the paper stops at N = 8; the sweep's N = 12, 16 go beyond it.
@@ -114,6 +114,8 @@ def users_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     for x in experiment.settings():
         means = {m: _ci(list(_values(runs, m, x).values())) for m in ("hybrid", "ep", "triple", "planner", "greedy")
                  if (m, x) in runs}
+        if not means:
+            continue
         if x in xs:
             least.append(_mean(runs, "hybrid", x) < min(_mean(runs, "ep", x), _mean(runs, "triple", x)))
         parts.append(f"N={x:g}: " + ", ".join(f"{LABELS[m].split(' (')[0]} {_fmt(*v)}" for m, v in means.items()))
@@ -153,11 +155,12 @@ def planner_claims(experiment: Experiment, runs: dict, xs: list[float]) -> list[
         if _missing(runs, experiment, (method, "planner")):
             claims.append(Claim(fig, text, "not run", f"no runs of {method} or planner"))
             continue
-        flags, parts = [], []
+        flags, parts, seeds = [], [], set()
         for x in experiment.settings():
             ratios = _ratios(runs, method, "planner", x)
             if not ratios:
                 continue
+            seeds.add(len(ratios))
             mean, half = _ci(ratios)
             if x in xs:
                 flags.append(mean <= PLANNER_TOLERANCE)
@@ -166,17 +169,19 @@ def planner_claims(experiment: Experiment, runs: dict, xs: list[float]) -> list[
             parts.append(f"N={x:g}: ratio {mean:.3f} ± {half:.3f}, paired diff {diff_mean:+.2f} ± {diff_half:.2f} s, "
                          f"success {success:.0%}")
         claims.append(Claim(fig, text, _verdict(flags) if flags else "not run",
-                            "; ".join(parts) + f" (n = {len(ratios)} seeds; judged at N <= {PAPER_MAX_USERS})"))
+                            "; ".join(parts) + f" (n = {'/'.join(map(str, sorted(seeds)))} seeds; judged at N <= "
+                            f"{PAPER_MAX_USERS})"))
     return claims
 
 
 def datasize_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     fig = experiment.spec.figure
     text = "Mission time grows linearly with data size (Hybrid, EP); Triple PPO stays at T_max (N = 8)"
-    missing = _missing(runs, experiment, PAPER_BUDGET_METHODS)
-    if missing:
-        return [Claim(fig, text, "not run", f"no runs of {', '.join(missing)}")]
-    xs = np.array(experiment.settings(), dtype=float)
+    complete = [x for x in experiment.settings() if all((m, x) in runs for m in PAPER_BUDGET_METHODS)]
+    if len(complete) < 3:  # a line through fewer points says nothing
+        return [Claim(fig, text, "not run", f"every learner has run at {len(complete)} of "
+                      f"{len(experiment.settings())} data sizes ({', '.join(f'{x:g}' for x in complete) or 'none'})")]
+    xs = np.array(complete, dtype=float)
     flags, parts = [], []
     for method in ("hybrid", "ep", "planner", "greedy"):
         if not any((method, x) in runs for x in xs):
@@ -191,6 +196,7 @@ def datasize_claims(experiment: Experiment, runs: dict) -> list[Claim]:
     triple = [_mean(runs, "triple", x) for x in xs]
     flags.append(all(t >= 0.95 * t_max for t in triple))
     parts.append("Triple: " + ", ".join(f"{t:.0f}" for t in triple) + " s")
+    parts.append(f"over {', '.join(f'{x:g}' for x in complete)} Mb")
     return [Claim(fig, text, _verdict(flags), "; ".join(parts))]
 
 
@@ -255,8 +261,10 @@ def training_claims(experiment: Experiment, runs: dict, out_root: Path) -> list[
 
 def time_to_planner_claim(experiment: Experiment, out_root: Path) -> Claim:
     """How many env steps and wall-clock seconds each learner's training curve needs to come within
-    5% of the planner (from the training summary; not a claim of the paper)."""
-    text = "Every learner's training curve comes within 5% of the planner (env steps and wall time it takes)"
+    5% (and 10%, 25%) of the planner, from the training summary; not a claim of the paper. The
+    verdict is on 5%: every seed of every learner gets there."""
+    text = ("Every learner's training curve comes within 5% of the planner (with the env steps and wall "
+            "time to 5 / 10 / 25%)")
     path = out_root / experiment.spec.name / "summary.csv"
     rows = read_summary(path) if path.exists() else []
 
@@ -265,18 +273,24 @@ def time_to_planner_claim(experiment: Experiment, out_root: Path) -> Claim:
 
     parts, flags = [], []
     for method in experiment.spec.methods:
-        reached = cell(method, "reached_planner_5pct")
-        if method not in RL_METHODS or reached is None:
+        if method not in RL_METHODS or cell(method, f"reached_planner_{PLANNER_GAPS_PCT[0]}pct") is None:
             continue
-        flags.append(reached["mean"] == 1.0)
-        steps, wall = cell(method, "global_step_to_planner_5pct"), cell(method, "wall_time_s_to_planner_5pct")
-        where = "" if steps is None else (f": {_fmt(steps['mean'] / 1e6, steps['ci95'] / 1e6)} M steps, "
-                                          f"{_fmt(wall['mean'], wall['ci95'])} s")
-        parts.append(f"{LABELS[method]}: {reached['mean']:.0%} of {int(reached['n'])} seeds{where}")
+        cells = []
+        for gap in PLANNER_GAPS_PCT:
+            reached = cell(method, f"reached_planner_{gap}pct")
+            if gap == PLANNER_GAPS_PCT[0]:
+                flags.append(reached["mean"] == 1.0)
+            steps = cell(method, f"global_step_to_planner_{gap}pct")
+            wall = cell(method, f"wall_time_s_to_planner_{gap}pct")
+            where = "" if steps is None else (f" at {_fmt(steps['mean'] / 1e3, steps['ci95'] / 1e3)} k steps, "
+                                              f"{_fmt(wall['mean'], wall['ci95'])} s")
+            cells.append(f"{gap}%: {reached['mean']:.0%} of {int(reached['n'])} seeds{where}")
+        parts.append(f"{LABELS[method]}: " + ", ".join(cells))
     if not parts:
         return Claim(experiment.spec.figure, text, "not run", "no training curves with a planner reference")
     return Claim(experiment.spec.figure, text, _verdict(flags),
-                 "; ".join(parts) + " (mean ± 95% CI over the seeds that reach it)")
+                 "; ".join(parts) + " (training curves: sampled actions, bins of "
+                 f"{experiment.spec.curve_bin_episodes} episodes; mean ± 95% CI over the seeds that get there)")
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> float:

@@ -10,6 +10,7 @@ import numpy as np
 
 from trainers.experiments.spec import BASELINE_METHODS, LABELS, REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import to_float
+from trainers.experiments.summary import PLANNER_GAPS_PCT
 from uav_marl import physics
 from uav_marl.actions import best_model_scale
 from uav_marl.config import EnvConfig
@@ -120,7 +121,7 @@ def _plot_sweep(ax: Any, experiment: Experiment, rows: list[dict[str, Any]],
     if spec_.zoom_x:
         lo, hi = spec_.zoom_x
         inside = [r["mean"] for r in rows if r["metric"] == "mission_time_s" and r["x"] not in (None, "")
-                  and lo <= float(r["x"]) <= hi and r["method"] in RL_METHODS + ("greedy",)]
+                  and lo <= float(r["x"]) <= hi and r["method"] in RL_METHODS + ("greedy", "planner")]
         if inside:
             inset.set_xlim(lo - 0.1 * step, hi + 0.1 * step)
             inset.set_ylim(min(inside) - 1.5, max(inside) + 1.5)
@@ -225,19 +226,24 @@ def _plot_training(axes: Any, experiment: Experiment, rows: list[dict[str, Any]]
         ax.set_ylim(0, t_max * 1.08)
     axes[0].set_ylabel("Mission time during training (s)")
     axes[0].legend(fontsize=7, loc="lower left")
-    axes[-1].legend(fontsize=6.5, loc="lower left", title="to within 5% of the planner: seeds, mean steps and s",
-                    title_fontsize=6.5)
+    axes[-1].legend(fontsize=6.5, loc="upper right", title_fontsize=6.5,
+                    title="within p% of the planner: share of seeds, at mean env steps, s")
 
 
 def _time_to_planner(rows: list[dict[str, Any]], method: str) -> str:
+    """Legend text: per gap of PLANNER_GAPS_PCT the share of seeds whose curve gets within it of
+    the planner, and their mean env steps and seconds to get there."""
     def metric(name: str) -> dict[str, Any] | None:
         return next((r for r in rows if r["method"] == method and r["metric"] == name), None)
 
-    reached, steps, wall = metric("reached_planner_5pct"), metric("global_step_to_planner_5pct"), \
-        metric("wall_time_s_to_planner_5pct")
-    if reached is None:
-        return ""
-    share = f"{reached['mean']:.0%} of seeds"
-    if steps is None or wall is None:
-        return f": {share}"
-    return f": {share}, {steps['mean']:.3g} steps, {wall['mean']:.0f} s"
+    parts = []
+    for gap in PLANNER_GAPS_PCT:
+        reached = metric(f"reached_planner_{gap}pct")
+        if reached is None:
+            continue
+        steps, wall = metric(f"global_step_to_planner_{gap}pct"), metric(f"wall_time_s_to_planner_{gap}pct")
+        text = f"{gap}%: {reached['mean']:.0%}"
+        if steps is not None and wall is not None:
+            text += f" at {steps['mean'] / 1e6:.2f}M, {wall['mean']:.0f} s"
+        parts.append(text)
+    return ("\n" + "; ".join(parts)) if parts else ""

@@ -54,21 +54,23 @@ def _summary_row(name: str, method: str, x: float | None, metric: str, s: dict[s
             "ci_low": s["mean"] - s["ci95"], "ci_high": s["mean"] + s["ci95"]}
 
 
-#: Training curves: a learner is "within 5% of the planner" once a bin's mean training mission
-#: time is at most this factor times the planner's evaluation mean at the same setting.
-PLANNER_FACTOR = 1.05
+#: Training curves: a learner is "within p% of the planner" once a bin's mean training mission
+#: time (sampled actions) is at most (1 + p/100) times the planner's evaluation mean at the same
+#: setting. 5% is the learners' aim; the exploring policy's curve rarely gets there, so 10% and 25%
+#: are reported too.
+PLANNER_GAPS_PCT = (5, 10, 25)
 CURVE_COLUMNS = ("mission_time_s", "global_step", "wall_time_s")
 
 
 def _curve_rows(experiment: Experiment, grouped: dict, out_dir: Path) -> list[dict[str, Any]]:
     """Training curves: per bin of episodes (x = its last episode) the mean and CI over seeds of the
     mission time, the env steps and the training wall-clock seconds at the bin's end; and per
-    learner the env steps and wall seconds at which a seed's curve first comes within
-    PLANNER_FACTOR of the planner (x empty; seeds that never do are left out, the fraction that
-    does is metric 'reached_planner_5pct')."""
+    learner and gap p of PLANNER_GAPS_PCT the env steps and wall seconds at which a seed's curve
+    first comes within p% of the planner (x empty, metrics 'global_step_to_planner_{p}pct' and
+    'wall_time_s_to_planner_{p}pct'; seeds that never do are left out, the fraction that does is
+    'reached_planner_{p}pct')."""
     width = experiment.spec.curve_bin_episodes
     planner = [to_float(r["mission_time_s"]) for r in grouped.get(("planner", None), [])]
-    target = PLANNER_FACTOR * float(np.mean(planner)) if planner else None
     out = []
     for method in experiment.spec.methods:
         histories = [history_columns(out_dir / r["history"], CURVE_COLUMNS)
@@ -86,14 +88,15 @@ def _curve_rows(experiment: Experiment, grouped: dict, out_dir: Path) -> list[di
             for column in CURVE_COLUMNS:
                 out.append(_summary_row(experiment.spec.name, method, episode, f"train_{column}",
                                         sample_stats(binned[column][:, b])))
-        if target is not None:
+        for gap in PLANNER_GAPS_PCT if planner else ():
+            target = (1 + gap / 100) * float(np.mean(planner))
             reached = [np.flatnonzero(curve <= target) for curve in binned["mission_time_s"]]
             firsts = [(seed, hits[0]) for seed, hits in enumerate(reached) if hits.size]
-            out.append(_summary_row(experiment.spec.name, method, None, "reached_planner_5pct",
+            out.append(_summary_row(experiment.spec.name, method, None, f"reached_planner_{gap}pct",
                                     sample_stats([float(hits.size > 0) for hits in reached])))
             for column in ("global_step", "wall_time_s"):
                 values = [binned[column][seed, first] for seed, first in firsts]
                 if values:
-                    out.append(_summary_row(experiment.spec.name, method, None, f"{column}_to_planner_5pct",
+                    out.append(_summary_row(experiment.spec.name, method, None, f"{column}_to_planner_{gap}pct",
                                             sample_stats(values)))
     return out

@@ -10,6 +10,7 @@ sweep_label: Number of users N
 methods: [hybrid, ep, triple, hybrid_long, planner, greedy, hover, lower_bound]
 seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
+zoom_x: [4, 8]  # an inset over the paper's N (the means)
 long_values: [4, 5, 6, 7, 8]  # hybrid_long (TrainConfig's default budget) at the paper's N only: at N = 12, 16 it alone would take ~1 h
 eval_episodes: 100
 env_config: default.yaml
