@@ -34,7 +34,7 @@ import numpy as np
 
 from trainers.experiments.spec import EXPERIMENTS, LABELS, PAPER_BUDGET_METHODS, RL_METHODS, Experiment, load_experiment
 from trainers.experiments.store import history_columns, read_summary, to_float
-from trainers.experiments.summary import PLANNER_GAPS_PCT, matching_runs
+from trainers.experiments.summary import PLANNER_GAPS_PCT, matching_runs, summary_row
 from uav_marl.stats import sample_stats
 
 #: Fig. 4 of the paper stops at N = 8; the sweep's N = 12, 16 go beyond it.
@@ -268,20 +268,17 @@ def time_to_planner_claim(experiment: Experiment, out_root: Path) -> Claim:
     path = out_root / experiment.spec.name / "summary.csv"
     rows = read_summary(path) if path.exists() else []
 
-    def cell(method: str, metric: str) -> dict[str, Any] | None:
-        return next((r for r in rows if r["method"] == method and r["metric"] == metric), None)
-
     parts, flags = [], []
     for method in experiment.spec.methods:
-        if method not in RL_METHODS or cell(method, f"reached_planner_{PLANNER_GAPS_PCT[0]}pct") is None:
+        if method not in RL_METHODS or summary_row(rows, method, f"reached_planner_{PLANNER_GAPS_PCT[0]}pct") is None:
             continue
         cells = []
         for gap in PLANNER_GAPS_PCT:
-            reached = cell(method, f"reached_planner_{gap}pct")
+            reached = summary_row(rows, method, f"reached_planner_{gap}pct")
             if gap == PLANNER_GAPS_PCT[0]:
                 flags.append(reached["mean"] == 1.0)
-            steps = cell(method, f"global_step_to_planner_{gap}pct")
-            wall = cell(method, f"wall_time_s_to_planner_{gap}pct")
+            steps = summary_row(rows, method, f"global_step_to_planner_{gap}pct")
+            wall = summary_row(rows, method, f"wall_time_s_to_planner_{gap}pct")
             where = "" if steps is None else (f" at {_fmt(steps['mean'] / 1e3, steps['ci95'] / 1e3)} k steps, "
                                               f"{_fmt(wall['mean'], wall['ci95'])} s")
             cells.append(f"{gap}%: {reached['mean']:.0%} of {int(reached['n'])} seeds{where}")

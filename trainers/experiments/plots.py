@@ -10,7 +10,7 @@ import numpy as np
 
 from trainers.experiments.spec import BASELINE_METHODS, LABELS, REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import to_float
-from trainers.experiments.summary import PLANNER_GAPS_PCT
+from trainers.experiments.summary import PLANNER_GAPS_PCT, summary_row
 from uav_marl import physics
 from uav_marl.actions import best_model_scale
 from uav_marl.config import EnvConfig
@@ -214,7 +214,7 @@ def _plot_training(axes: Any, experiment: Experiment, rows: list[dict[str, Any]]
                     label += _time_to_planner(rows, method)
                 _line(ax, x, mean, half, method, label=label, marker="", clip=(0.0, t_max))
             else:
-                value = next((r for r in rows if r["method"] == method and r["metric"] == "mission_time_s"), None)
+                value = summary_row(rows, method, "mission_time_s")
                 if value is not None:
                     suffix = "" if method in REFERENCE_METHODS else " (evaluation)"
                     ax.axhline(value["mean"], label=f"{LABELS.get(method, method)}{suffix}",
@@ -233,15 +233,13 @@ def _plot_training(axes: Any, experiment: Experiment, rows: list[dict[str, Any]]
 def _time_to_planner(rows: list[dict[str, Any]], method: str) -> str:
     """Legend text: per gap of PLANNER_GAPS_PCT the share of seeds whose curve gets within it of
     the planner, and their mean env steps and seconds to get there."""
-    def metric(name: str) -> dict[str, Any] | None:
-        return next((r for r in rows if r["method"] == method and r["metric"] == name), None)
-
     parts = []
     for gap in PLANNER_GAPS_PCT:
-        reached = metric(f"reached_planner_{gap}pct")
+        reached = summary_row(rows, method, f"reached_planner_{gap}pct")
         if reached is None:
             continue
-        steps, wall = metric(f"global_step_to_planner_{gap}pct"), metric(f"wall_time_s_to_planner_{gap}pct")
+        steps = summary_row(rows, method, f"global_step_to_planner_{gap}pct")
+        wall = summary_row(rows, method, f"wall_time_s_to_planner_{gap}pct")
         text = f"{gap}%: {reached['mean']:.0%}"
         if steps is not None and wall is not None:
             text += f" at {steps['mean'] / 1e6:.2f}M, {wall['mean']:.0f} s"

@@ -31,6 +31,11 @@ def matching_runs(experiment: Experiment, out_dir: Path) -> dict[tuple[str, floa
     return dict(grouped)
 
 
+def summary_row(rows: list[dict[str, Any]], method: str, metric: str) -> dict[str, Any] | None:
+    """The first summary row of ``method`` and ``metric`` (any setting), or None."""
+    return next((r for r in rows if r["method"] == method and r["metric"] == metric), None)
+
+
 def summarise_experiment(experiment: Experiment, out_dir: Path) -> list[dict[str, Any]]:
     """Summary rows (one per method, setting and metric) from the runs that match the spec."""
     grouped = matching_runs(experiment, out_dir)
