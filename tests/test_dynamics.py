@@ -410,11 +410,11 @@ def test_determinism_same_seed_same_trajectory():
     assert not np.array_equal(first[CHANNEL_AGENT], third[CHANNEL_AGENT])
 
 
-def test_fixed_layout_and_randomised_users():
+def test_fixed_placement_and_randomised_users():
     env = uav_marl.parallel_env("hybrid", observe_user_positions=True)
     pos = [env.reset(seed=s)[0][CONTINUOUS_AGENT][-10:] for s in (0, 1)]
     np.testing.assert_array_equal(pos[0], pos[1])  # the layout does not depend on the episode seed
-    other = uav_marl.parallel_env("hybrid", observe_user_positions=True, layout_seed=1)
+    other = uav_marl.parallel_env("hybrid", observe_user_positions=True, placement_seed=1)
     assert not np.array_equal(other.reset(seed=0)[0][CONTINUOUS_AGENT][-10:], pos[0])
     explicit = [[10.0, 20.0], [30.0, 40.0], [50.0, 60.0], [70.0, 80.0], [200.0, 0.0]]
     env = uav_marl.parallel_env("hybrid", observe_user_positions=True, user_positions_m=explicit)

@@ -212,3 +212,25 @@ def test_training_curves_time_to_planner(tmp_path: Path) -> None:
     # Within 25% (<= 25 s): seed 0 from its third bin, seed 1 (25 s) too.
     assert by_metric[("reached_planner_25pct", "")]["mean"] == pytest.approx(1.0)
     assert by_metric[("global_step_to_planner_25pct", "")]["mean"] == pytest.approx(60.0)
+
+
+@pytest.mark.parametrize("name", ["users", "datasize", "lambda", "training"])
+def test_committed_results_are_matched_by_the_packaged_specs(name):
+    """Every row of results/NAME/runs.csv is a job of the packaged spec: a code change that alters
+    job hashes (a renamed field, a new default) would orphan the sweep and fail here."""
+    runs = Path(__file__).resolve().parents[1] / "results" / name / "runs.csv"
+    if not runs.exists():
+        pytest.skip(f"{runs} is not in this checkout")
+    wanted = {job.config_hash for job in jobs.make_jobs(spec.load_experiment(name))}
+    stored = {row["config_hash"] for row in store.read_runs(runs)}
+    assert stored, f"{runs} holds no rows"
+    assert stored <= wanted, f"{len(stored - wanted)} of {len(stored)} rows of {runs} match no job"
+
+
+def test_renamed_env_fields_hash_under_their_schema_1_name():
+    experiment = spec.load_experiment("users")
+    job = jobs.make_jobs(experiment)[0]
+    renamed = jobs.Job(**{**{f: getattr(job, f) for f in job.__dataclass_fields__},
+                          "env": {**job.env, "placement_seed": job.env["placement_seed"] + 1}})
+    assert renamed.config_hash != job.config_hash
+    assert set(jobs.HASHED_UNDER_SCHEMA_1_NAME) <= set(job.env)

@@ -244,6 +244,18 @@ def test_energy_hand_values():
     np.testing.assert_allclose(e, 0.19968 * eta**2, rtol=1e-12)
 
 
+def test_semantic_utility_hand_values_and_broadcast():
+    assert float(physics.semantic_utility(0.9, 0.2, 0.8)) == pytest.approx(0.8 * 0.9 - 0.2 * 0.2, rel=1e-15)
+    assert float(physics.semantic_utility(0.9, 0.2, 1.0)) == pytest.approx(0.9, rel=1e-15)
+    assert float(physics.semantic_utility(0.9, 0.2, 0.0)) == pytest.approx(-0.2, rel=1e-15)
+    quality = np.random.default_rng(7).uniform(0.6, 0.9, size=(4, 3))
+    energy_j = np.array([0.1, 0.2, 0.3])
+    got = physics.semantic_utility(quality, energy_j, 0.3)
+    assert got.shape == (4, 3)
+    for b, n in itertools.product(range(4), range(3)):
+        assert got[b, n] == pytest.approx(0.3 * quality[b, n] - 0.7 * energy_j[n], rel=1e-14)
+
+
 @pytest.mark.parametrize("lam", [0.0, 0.05, 0.2, 0.5, 0.8, 0.95, 1.0])
 @pytest.mark.parametrize("e_full", [0.19968, 0.02, 2.0])
 def test_optimal_model_scale_against_brute_force(lam, e_full):

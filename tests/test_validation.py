@@ -192,7 +192,7 @@ BAD_VALUES = {
     "fail_penalty": ([1.0, -1e300], "[-1e+09, 0]"),
     "out_of_area_penalty": ([0.5, -1e300], "[-1e+09, 0]"),
     "latent_size": ([0, 10**7], "[1, 1000000]"),
-    "layout_seed": ([-1, 2**64], "[0, 9223372036854775807]"),
+    "placement_seed": ([-1, 2**64], "[0, 9223372036854775807]"),
     "channel_action": (["both", ""], "'multidiscrete', 'joint'"),
     "utility_reward": (["per_step"], "'per_bit', 'per_slot'"),
 }
@@ -208,7 +208,7 @@ def test_bad_config_values_name_field_and_range(name, value, allowed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(name=st.sampled_from(["num_users", "num_channels", "latent_size", "layout_seed"]),
+@given(name=st.sampled_from(["num_users", "num_channels", "latent_size", "placement_seed"]),
        value=st.one_of(st.sampled_from(["five", "", "5", "1e3"]), st.floats(0.1, 5.9).filter(lambda v: v != int(v)),
                        st.just(True), st.just([3]), st.just(None), st.sampled_from([float("nan"), float("inf")])))
 def test_wrong_type_for_integer_fields(name, value):

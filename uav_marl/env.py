@@ -103,7 +103,8 @@ class UAVSemComEnv(ParallelEnv):
 
     ## Version history
 
-    - v0: first release.
+    - v0: first release. Later, without changing any episode: the EnvConfig field `layout_seed`
+      became `placement_seed` ("layout" names the agents only).
     """
 
     metadata = {"render_modes": ["human", "rgb_array", "ansi"], "name": ENV_NAME,

@@ -1,6 +1,6 @@
 """Run a policy for a number of episodes and summarise mission time, success, eta, Q and energy.
 
-Episode i is copy i of a batch seeded with ``seed``, so episode i sees the same user layout and the
+Episode i is copy i of a batch seeded with ``seed``, so episode i sees the same user placement and the
 same fading in every slot whatever the policy: comparisons between policies are paired.
 :func:`evaluate` plays the episodes in chunks of at most :data:`CHUNK_EPISODES` (episode i still
 seeded with ``seed + i``) and keeps running sums, so its memory does not grow with the episodes.

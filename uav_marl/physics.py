@@ -207,6 +207,21 @@ def computation_energy_j(eta: np.ndarray, latent_size: float, enc_coeff: float, 
     return per_unit_scale * eta * eta
 
 
+def semantic_utility(quality: np.ndarray, energy_j: np.ndarray, quality_weight: float) -> np.ndarray:
+    """Per-user semantic utility, the summand of eq. (11): lambda Q - (1 - lambda) E.
+
+    Args:
+        quality: (...) reconstruction quality Q of eq. (2) (dimensionless).
+        energy_j: (...) computing energy E of eq. (12), J (broadcasts against ``quality``).
+        quality_weight: lambda in [0, 1], the weight of quality against energy.
+
+    Returns:
+        (...) utility (dimensionless; E enters in J, as in the paper's eq. (11)).
+    """
+    lam = float(quality_weight)
+    return lam * np.asarray(quality, dtype=np.float64) - (1.0 - lam) * np.asarray(energy_j, dtype=np.float64)
+
+
 def optimal_model_scale(quality_weight: float, weights: tuple[float, float, float, float],
                         energy_at_full_scale_j: float, eta_min: float) -> float:
     """eta* maximising the per-bit utility lambda Q(eta) - (1 - lambda) E(eta) over [eta_min, 1].
@@ -216,14 +231,14 @@ def optimal_model_scale(quality_weight: float, weights: tuple[float, float, floa
     The utility is unimodal on (0, 1] for the paper's weights, so a bracketed ternary search on a
     fine grid is exact to 1e-9.
     """
-    lam = float(quality_weight)
+    def utility(eta):
+        return semantic_utility(reconstruction_quality(eta, weights), energy_at_full_scale_j * eta * eta,
+                                quality_weight)
+
     grid = np.linspace(eta_min, 1.0, 20001)
-    utility = lam * reconstruction_quality(grid, weights) - (1.0 - lam) * energy_at_full_scale_j * grid**2
-    best = int(np.argmax(utility))
+    best = int(np.argmax(utility(grid)))
     lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, grid.size - 1)]
     for _ in range(60):
         a, b = lo + (hi - lo) / 3.0, hi - (hi - lo) / 3.0
-        ua = lam * reconstruction_quality(a, weights) - (1.0 - lam) * energy_at_full_scale_j * a * a
-        ub = lam * reconstruction_quality(b, weights) - (1.0 - lam) * energy_at_full_scale_j * b * b
-        lo, hi = (a, hi) if ua < ub else (lo, b)
+        lo, hi = (a, hi) if utility(a) < utility(b) else (lo, b)
     return float(np.clip(0.5 * (lo + hi), eta_min, 1.0))

@@ -107,10 +107,10 @@ def build_spaces(config: EnvConfig, layout: str) -> tuple[dict[str, spaces.Space
 
 
 def fixed_user_positions(config: EnvConfig) -> np.ndarray:
-    """(N, 2) user positions in m: the explicit ones, or a uniform draw from ``layout_seed``."""
+    """(N, 2) user positions in m: the explicit ones, or a uniform draw from ``placement_seed``."""
     if config.user_positions_m is not None:
         return np.asarray(config.user_positions_m, dtype=np.float64)
-    rng = np.random.default_rng(config.layout_seed)
+    rng = np.random.default_rng(config.placement_seed)
     return rng.uniform(0.0, config.area_size_m, size=(config.num_users, 2))
 
 
@@ -161,9 +161,9 @@ class UAVSemComVector:
         self._obs_channel_size, self._obs_continuous_size = sizes[CHANNEL_AGENT], sizes[CONTINUOUS_AGENT]
         self._agent_names = frozenset(self.agents)
         self._joint_channel = isinstance(self._act_spaces[CHANNEL_AGENT], spaces.Discrete)
-        self._layout_positions = fixed_user_positions(cfg)
+        self._fixed_positions = fixed_user_positions(cfg)
         b, n = self.num_envs, self._n
-        self.users_xy_m = np.broadcast_to(self._layout_positions, (b, n, 2)).copy()
+        self.users_xy_m = np.broadcast_to(self._fixed_positions, (b, n, 2)).copy()
         self.uav_xy_m = np.zeros((b, 2))
         self.remaining_bits = np.zeros((b, n))
         self.step_count = np.zeros(b, dtype=np.int64)
@@ -450,7 +450,7 @@ class UAVSemComVector:
         eta = decoded["eta"]
         quality = physics.reconstruction_quality(eta, self._weights)
         energy = physics.computation_energy_j(eta, *cfg.energy_args)
-        per_user_utility = cfg.quality_weight * quality - (1.0 - cfg.quality_weight) * energy
+        per_user_utility = physics.semantic_utility(quality, energy, cfg.quality_weight)
         if cfg.utility_reward == "per_bit":
             utility_weight = delivered * (1.0 / cfg.data_bits)
         else:  # literal eq. (14): the whole utility every slot.

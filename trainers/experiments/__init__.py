@@ -22,8 +22,8 @@ Student-t 95% confidence interval over seeds, per method and setting) and ``figu
 rebuilt from all matching rows.
 
 Seeds: seed ``s`` trains with seed ``s`` and evaluates on episodes seeded from ``10**6 * (s + 1)``,
-the same episodes for every method, so comparisons at one seed are paired; the user layout is
-fixed by the env's ``layout_seed`` (the paper's single scenario) unless the env says otherwise.
+the same episodes for every method, so comparisons at one seed are paired; the user placement is
+fixed by the env's ``placement_seed`` (the paper's single scenario) unless the env says otherwise.
 
 Modules: :mod:`~trainers.experiments.spec` (the spec and its loading), :mod:`~.jobs` (one job and
 how it runs), :mod:`~.store` (runs.csv, histories, summary.csv), :mod:`~.runner` (running a sweep,

@@ -29,6 +29,9 @@ SOURCE_ROOT = Path(__file__).resolve().parents[2]
 #: Bump when the meaning of a job's result changes, so old rows stop matching.
 JOB_SCHEMA = 1
 EVAL_SEED_STRIDE = 10**6
+#: EnvConfig fields renamed since schema 1, hashed under their schema-1 name: a rename changes no
+#: result, so it must not make every stored job look new (new name -> name in the hash).
+HASHED_UNDER_SCHEMA_1_NAME = {"placement_seed": "layout_seed"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,7 +54,8 @@ class Job:
     @property
     def config_hash(self) -> str:
         """Hash of everything that determines the job's result (not of the experiment's name)."""
-        payload: dict[str, Any] = {"schema": JOB_SCHEMA, "method": self.method, "env": self.env}
+        env = {HASHED_UNDER_SCHEMA_1_NAME.get(key, key): value for key, value in self.env.items()}
+        payload: dict[str, Any] = {"schema": JOB_SCHEMA, "method": self.method, "env": env}
         if self.method not in REFERENCE_METHODS:
             payload.update(seed=self.seed, eval_episodes=self.eval_episodes, eval_seed=self.eval_seed)
         if self.method in RL_METHODS:

@@ -28,8 +28,8 @@ quality_weight: 0.5  # lambda, importance of Q against energy, eq. (11); allowed
 time_penalty_per_s: 1.0  # r_time per second of mission; allowed [0, 1e+06]
 fail_penalty: -100.0  # r_fail when T_max is reached with data left, eq. (16); allowed [-1e+09, 0]
 out_of_area_penalty: -10.0  # r_penalty when a move would leave the area, eq. (19); allowed [-1e+09, 0]
-layout_seed: 0  # seed of the fixed user layout (when user_positions_m is not given); allowed [0, 9223372036854775807]
-user_positions_m: null  # explicit user positions [[x, y], ...] inside the area; None draws them from layout_seed; allowed [0, 100000]
+placement_seed: 0  # seed of the fixed user placement (when user_positions_m is not given); allowed [0, 9223372036854775807]
+user_positions_m: null  # explicit user positions [[x, y], ...] inside the area; None draws them from placement_seed; allowed [0, 100000]
 randomize_users: false  # re-draw user positions at every reset (adds them to observations); allowed any value
 observe_user_positions: false  # add user positions x/L, y/L to the continuous observations; allowed any value
 observe_time: false  # add elapsed time t/T_max to every observation; allowed any value
