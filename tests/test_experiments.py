@@ -234,3 +234,14 @@ def test_renamed_env_fields_hash_under_their_schema_1_name():
                           "env": {**job.env, "placement_seed": job.env["placement_seed"] + 1}})
     assert renamed.config_hash != job.config_hash
     assert set(jobs.HASHED_UNDER_SCHEMA_1_NAME) <= set(job.env)
+
+
+def test_options_added_since_schema_1_change_the_hash_only_when_used():
+    job = next(j for j in jobs.make_jobs(spec.load_experiment("users")) if j.method == "hybrid")
+    fields = {f: getattr(job, f) for f in job.__dataclass_fields__}
+    for option, schema_1_value in jobs.ADDED_SINCE_SCHEMA_1.items():
+        assert job.train[option] == schema_1_value
+        without = {k: v for k, v in job.train.items() if k != option}
+        assert jobs.Job(**{**fields, "train": without}).config_hash == job.config_hash
+    used = jobs.Job(**{**fields, "train": {**job.train, "initial_power": "max"}})
+    assert used.config_hash != job.config_hash

@@ -215,3 +215,24 @@ def test_per_user_channel_head_trains_and_needs_the_factorised_channel_action():
     from uav_marl.config import ConfigError
     with pytest.raises(ConfigError, match="per_user"):
         train(tiny(channel_head="per_user"), EASY.replace(channel_action="joint"))
+
+
+@pytest.mark.parametrize("layout", ["hybrid", "triple", "ep"])
+def test_initial_power_max_starts_every_user_at_p_max(layout):
+    """initial_power 'max': the untrained policy's mean powers decode to P_max (the env's own decoder),
+    the other entries stay at the zero-mean start; 'mid' keeps CleanRL's zero-mean head (P_max / 2)."""
+    from trainers.loop import build_learners
+    from uav_marl.vector import UAVSemComVector
+
+    env_config = EnvConfig(num_users=3)
+    sim = UAVSemComVector(4, layout, env_config)
+    obs, _ = sim.reset(seed=0)
+    for initial_power, expected_w in (("max", env_config.max_power_w), ("mid", env_config.max_power_w / 2)):
+        learners = build_learners(TrainConfig(layout=layout, initial_power=initial_power), env_config)
+        actions = {agent: learner.predict(obs[agent], deterministic=True) for agent, learner in learners.items()}
+        decoded = sim.decode_actions(actions)
+        tolerance = 0.05 * env_config.max_power_w
+        if layout == "ep":
+            expected_w = env_config.max_power_w
+        np.testing.assert_allclose(decoded["power_w"], expected_w, atol=tolerance)
+        np.testing.assert_allclose(decoded["move_m"], 0.0, atol=0.05 * env_config.max_speed_mps * env_config.slot_s)

@@ -90,6 +90,10 @@ class TrainConfig:
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
+    initial_power: str = _spec("mid", "where the power dimensions' mean starts: 'mid' (the zero-mean head, "
+                               "P_max / 2) or 'max' (the head's bias at the top of the range, P_max: the "
+                               "equal-power point, which the planner finds optimal; docs/model.md)",
+                               choices=("mid", "max"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
                                  "instead of a Gaussian clipped into the space: reaches the bounds smoothly")
     state_dependent_std: bool = _spec(False, "Gaussian log-std from a head on the actor features instead of "

@@ -47,7 +47,7 @@ from trainers.ppo import PPOLearner
 from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
-from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector
+from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector, power_entries
 
 # Fields that may differ between a checkpoint and the run resuming it.
 RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every")
@@ -93,6 +93,17 @@ def keep_freed_memory() -> None:
     mallopt(m_trim_threshold, 128 * 2**20)
 
 
+def initial_action_mean(train_config: TrainConfig, agent: str, action_space: Any,
+                        num_users: int) -> np.ndarray | None:
+    """The starting mean of ``agent``'s Box action that ``initial_power`` asks for (None: zero)."""
+    entries = power_entries(train_config.layout, num_users).get(agent)
+    if train_config.initial_power == "mid" or entries is None:
+        return None
+    mean = np.zeros(action_space.shape, np.float32)
+    mean[entries] = 1.0  # the top of [-1, 1]: P_max
+    return mean
+
+
 def build_learners(train_config: TrainConfig, env_config: EnvConfig,
                    custom: Mapping[str, Learner] | None = None) -> dict[str, Learner]:
     """A PPOLearner for every agent of the layout (in agent order, after seeding), except those in
@@ -116,10 +127,13 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
             # The first N entries of the continuous action are the model scales eta_n.
             utility_dims = env_config.num_users if train_config.utility_advantage and agent == CONTINUOUS_AGENT else 0
             per_user = train_config.channel_head == "per_user" and agent == CHANNEL_AGENT
-            learners[agent] = PPOLearner(probe.observation_space(agent), probe.action_space(agent),
+            action_space = probe.action_space(agent)
+            learners[agent] = PPOLearner(probe.observation_space(agent), action_space,
                                          train_config, seed=learner_seed, utility_dims=utility_dims,
                                          user_channels=(env_config.num_users, env_config.num_channels)
-                                         if per_user else None)
+                                         if per_user else None,
+                                         initial_mean=initial_action_mean(train_config, agent, action_space,
+                                                                          env_config.num_users))
     return learners
 
 

@@ -172,7 +172,7 @@ class Actor(nn.Module):
     """
 
     def __init__(self, obs_dim: int, action_space: spaces.Space, config: TrainConfig,
-                 user_channels: tuple[int, int] | None = None) -> None:
+                 user_channels: tuple[int, int] | None = None, initial_mean: np.ndarray | None = None) -> None:
         super().__init__()
         self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
         self.kind: str
@@ -202,6 +202,11 @@ class Actor(nn.Module):
             raise TypeError(f"unsupported action space {action_space!r}")
         # Small last layer: the initial policy is close to uniform / zero-mean.
         self.head = layer_init(nn.Linear(width, out), 0.01)
+        if initial_mean is not None:
+            if self.kind != "gaussian" or np.shape(initial_mean) != (out,):
+                raise ValueError(f"initial_mean: needs a Box action and shape ({out},), got {np.shape(initial_mean)}")
+            with torch.no_grad():
+                self.head.bias.copy_(torch.as_tensor(initial_mean, dtype=torch.float32))
         self.user_channels = user_channels
         if user_channels is not None:
             n, m = user_channels
@@ -344,14 +349,17 @@ class PPOLearner:
         config: hyperparameters (the learner reads the PPO, network and rollout fields).
         seed: seeds this learner's ``torch.Generator``; network initialisation uses the global
             torch RNG, which the loop seeds once.
+        initial_mean: (A,) starting mean of a Box action (the head's bias; its weights start near
+            0), in the action space's units; None starts at 0.
     """
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Space, config: TrainConfig,
-                 seed: int = 0, utility_dims: int = 0, user_channels: tuple[int, int] | None = None) -> None:
+                 seed: int = 0, utility_dims: int = 0, user_channels: tuple[int, int] | None = None,
+                 initial_mean: np.ndarray | None = None) -> None:
         self.config = config
         self.action_space = action_space
         self.obs_dim = int(np.prod(observation_space.shape))
-        self.actor = Actor(self.obs_dim, action_space, config, user_channels)
+        self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean)
         self.critic = Critic(self.obs_dim, config)
         self.is_box = isinstance(action_space, spaces.Box)
         if utility_dims and not (self.is_box and 0 < utility_dims < int(action_space.shape[0])):

@@ -72,6 +72,14 @@ def continuous_has_power(layout: str) -> bool:
     return layout == "hybrid"
 
 
+def power_entries(layout: str, num_users: int) -> dict[str, slice]:
+    """Which entries of which agent's action are the N transmit powers: the continuous agent's
+    N..2N-1 in 'hybrid' (after the N model scales), the whole power agent's in 'triple', none in 'ep'."""
+    if continuous_has_power(layout):
+        return {CONTINUOUS_AGENT: slice(num_users, 2 * num_users)}
+    return {POWER_AGENT: slice(0, num_users)} if layout == "triple" else {}
+
+
 def observation_sizes(config: EnvConfig) -> dict[str, int]:
     """Length of each agent's observation vector and of the global state."""
     n, m = config.num_users, config.num_channels

@@ -32,6 +32,9 @@ EVAL_SEED_STRIDE = 10**6
 #: EnvConfig fields renamed since schema 1, hashed under their schema-1 name: a rename changes no
 #: result, so it must not make every stored job look new (new name -> name in the hash).
 HASHED_UNDER_SCHEMA_1_NAME = {"placement_seed": "layout_seed"}
+#: TrainConfig options added since schema 1, left out of the hash while they hold the value that
+#: trains as schema 1 did: a new option must not orphan the stored jobs that do not use it.
+ADDED_SINCE_SCHEMA_1 = {"initial_power": "mid"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,7 +62,9 @@ class Job:
         if self.method not in REFERENCE_METHODS:
             payload.update(seed=self.seed, eval_episodes=self.eval_episodes, eval_seed=self.eval_seed)
         if self.method in RL_METHODS:
-            payload.update(train=self.train)  # holds layout, seed and the episode budget
+            # holds layout, seed and the episode budget
+            payload.update(train={key: value for key, value in self.train.items()
+                                  if ADDED_SINCE_SCHEMA_1.get(key, object()) != value})
         text = json.dumps(payload, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
