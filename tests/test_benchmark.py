@@ -7,6 +7,9 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -56,3 +59,32 @@ def test_learning_benchmark_reports_against_the_planner(capsys):
     (seed,) = report["seeds"]
     assert seed["ratio_to_planner"] == seed["mission_time_s"] / report["planner_s"]
     assert 0.0 <= seed["eta_error"] <= 1.0 and set(report["summary"]) >= {"mission_time_s", "eta_error"}
+
+
+def test_paired_benchmark_pairs_a_variant_with_the_stored_rows_by_seed(tmp_path, capsys):
+    from trainers.experiments.store import append_run
+
+    module = _load("paired")
+    stored, variant = tmp_path / "stored", tmp_path / "variant"
+    stored.mkdir()
+    variant.mkdir()
+
+    def row(method, x, seed, time_s, success=1.0):
+        return {"experiment": "users", "method": method, "x": x, "seed": seed, "config_hash": f"{method}{x}{seed}",
+                "mission_time_s": time_s, "success_rate": success, "finished_at": "now"}
+
+    for seed, (old, new, plan) in enumerate([(40.0, 38.0, 36.0), (44.0, 39.0, 36.0), (100.0, 40.0, 40.0)]):
+        append_run(stored / "runs.csv", row("hybrid", 8, seed, old, 0.0 if old == 100.0 else 1.0))
+        append_run(stored / "runs.csv", row("planner", 8, seed, plan))
+        append_run(variant / "runs.csv", row("hybrid", 8, seed, new))
+    append_run(variant / "runs.csv", row("hybrid", 8, 3, 30.0))  # no stored twin: left out
+    (result,) = module.compare(stored, variant, "hybrid")
+    diffs = np.array([-2.0, -5.0, -60.0])
+    assert result["seeds"] == 3
+    assert result["paired_diff_s"] == pytest.approx(diffs.mean())
+    assert result["paired_diff_ci95"] == pytest.approx(4.303 * diffs.std(ddof=1) / np.sqrt(3))
+    assert result["variant_ratio"] == pytest.approx(np.mean([38 / 36, 39 / 36, 40 / 40]))
+    assert (result["stored_failed"], result["variant_failed"]) == (1, 0)
+    assert module.main([str(stored), str(variant)]) == 0
+    assert "| 8 | 3 | 61.33 | 39.00 | -22.33" in capsys.readouterr().out
+    assert module.main([str(stored), str(variant), "--method", "ep"]) == 1
