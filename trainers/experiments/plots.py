@@ -160,12 +160,15 @@ def _plot_lambda(ax: Any, experiment: Experiment, rows: list[dict[str, Any]]) ->
         if method == "analytic":
             continue
         name = LABELS.get(method, method)
+        # The default-budget series is drawn hollow and larger, so it shows where it lies on the other.
+        hollow = "markerfacecolor" in STYLES.get(method, {})
         for metric, axis, color, marker, label in panels:
             x, mean, half = _series(rows, method, metric)
             if not x.size:
                 continue
-            (line,) = axis.plot(x, mean, color=color, marker=marker, markersize=6, linestyle="none",
-                                label=f"{label}, {name}")
+            (line,) = axis.plot(x, mean, color=color, marker=marker, markersize=9 if hollow else 6,
+                                markerfacecolor="none" if hollow else color, markeredgewidth=1.4,
+                                linestyle="none", label=f"{label}, {name}")
             if np.any(half > 0):
                 axis.errorbar(x, mean, yerr=half, color=color, linestyle="none", capsize=3)
             handles.append(line)
