@@ -37,6 +37,8 @@ VARIANTS: dict[str, dict] = {
     "normalize_obs": {"normalize_obs": True},
     "squash_actions": {"squash_actions": True},
     "potential_shaping_30": {"potential_shaping": 30.0},
+    "initial_power_mid": {"initial_power": "mid"},
+    "update_epochs_2": {"update_epochs": 2},
 }
 SETTINGS: dict[str, dict] = {
     "n5": {"num_users": 5},

@@ -90,10 +90,10 @@ class TrainConfig:
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
-    initial_power: str = _spec("mid", "where the power dimensions' mean starts: 'mid' (the zero-mean head, "
-                               "P_max / 2) or 'max' (the head's bias at the top of the range, P_max: the "
-                               "equal-power point, which the planner finds optimal; docs/model.md)",
-                               choices=("mid", "max"))
+    initial_power: str = _spec("max", "where the power dimensions' mean starts: 'max' (the head's bias at "
+                               "the top of the range, P_max: the equal-power point, which the planner finds "
+                               "optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the "
+                               "experiments' figures so far)", choices=("mid", "max"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
                                  "instead of a Gaussian clipped into the space: reaches the bounds smoothly")
     state_dependent_std: bool = _spec(False, "Gaussian log-std from a head on the actor features instead of "
@@ -133,7 +133,7 @@ class TrainConfig:
 # Learner options RLlib's PPO has no counterpart for. A --backend rllib run starts from these values
 # instead of the native defaults; choosing the native ones explicitly there is refused
 # (trainers.rllib.algorithm.check_supported).
-RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False}
+RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False, "initial_power": "mid"}
 
 
 def field_docs() -> list[tuple[str, Any, str, str]]:

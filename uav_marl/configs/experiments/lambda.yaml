@@ -20,6 +20,7 @@ env:
 train:
   num_envs: 32
   rollout_steps: 64
+  initial_power: mid  # the sweep in results/ was run so; 'max' (the trainer's default since) needs a rerun
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots
