@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("name", choices=(*EXPERIMENTS, "all", "report"),
                         help="users (Fig. 4), datasize (Fig. 5b), lambda (Fig. 5a), training (Fig. 6), all; "
                         "or report: the paper's claims checked against the runs under --out (OUT/claims.md)")
-    parser.add_argument("--seeds", type=int, help="seeds per point (spec default: 3)")
+    parser.add_argument("--seeds", type=int, help="seeds per point (default: the spec's, 5 in the packaged specs)")
     parser.add_argument("--episodes", type=int, help="training episodes per learner (overrides the spec)")
     parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per job (spec default: 100)")
     parser.add_argument("--jobs", type=int, default=1, help="jobs run in parallel processes (default 1)")
