@@ -8,7 +8,10 @@ eval_episodes: 100
 figure: Fig. 4
 kind: sweep
 long_values:
+- 4
 - 5
+- 6
+- 7
 - 8
 methods:
 - hybrid_long
@@ -32,11 +35,14 @@ quick:
     rollout_steps: 10
     update_epochs: 1
   train_episodes: 4
-seeds: 3
+seeds: 5
 sweep_field: num_users
 sweep_label: Number of users N
 sweep_values:
+- 4
 - 5
+- 6
+- 7
 - 8
 title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
 train:
