@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -22,17 +23,18 @@ from trainers.experiments.store import read_runs, to_float
 from uav_marl.stats import mean_ci95
 
 
-def by_setting_and_seed(folder: Path, method: str) -> dict[tuple[float, int], dict[str, float]]:
-    """{(x, seed): {'mission_time_s', 'success_rate'}} of ``method`` in ``folder/runs.csv``."""
+def by_setting_and_seed(folder: Path, method: str) -> dict[tuple[float | None, int], dict[str, float]]:
+    """{(x, seed): {'mission_time_s', 'success_rate'}} of ``method`` in ``folder/runs.csv`` (x None
+    for an experiment with one setting, as the training curves')."""
     rows = {}
     for row in read_runs(folder / "runs.csv"):
         if row["method"] == method:
-            x = to_float(row["x"]) if row["x"] else float("nan")
+            x = to_float(row["x"]) if row["x"] else None
             rows[(x, int(row["seed"]))] = {key: to_float(row[key]) for key in ("mission_time_s", "success_rate")}
     return rows
 
 
-def compare(stored: Path, variant: Path, method: str) -> list[dict[str, float]]:
+def compare(stored: Path, variant: Path, method: str) -> list[dict[str, Any]]:
     """One dict per setting that both folders hold for ``method`` (see the module docstring)."""
     base, other = by_setting_and_seed(stored, method), by_setting_and_seed(variant, method)
     planner = by_setting_and_seed(stored, "planner")
@@ -66,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     print("| x | seeds | stored s | variant s | variant - stored s | / planner (stored, variant) | failed seeds |")
     print("|---|---|---|---|---|---|---|")
     for r in results:
-        print(f"| {r['x']:g} | {r['seeds']} | {r['stored_s']:.2f} | {r['variant_s']:.2f} | "
+        x = "-" if r["x"] is None else f"{r['x']:g}"
+        print(f"| {x} | {r['seeds']} | {r['stored_s']:.2f} | {r['variant_s']:.2f} | "
               f"{r['paired_diff_s']:+.2f} ± {r['paired_diff_ci95']:.2f} | {r['stored_ratio']:.3f}, "
               f"{r['variant_ratio']:.3f} | {r['stored_failed']}, {r['variant_failed']} |")
     return 0

@@ -88,3 +88,11 @@ def test_paired_benchmark_pairs_a_variant_with_the_stored_rows_by_seed(tmp_path,
     assert module.main([str(stored), str(variant)]) == 0
     assert "| 8 | 3 | 61.33 | 39.00 | -22.33" in capsys.readouterr().out
     assert module.main([str(stored), str(variant), "--method", "ep"]) == 1
+    # One-setting experiments (no x, as the training curves') pair too.
+    for folder, time_s in ((stored, 40.0), (variant, 37.0)):
+        append_run(folder / "runs.csv", row("ep", None, 0, time_s))
+    append_run(stored / "runs.csv", row("planner", None, 0, 36.0))
+    (single,) = module.compare(stored, variant, "ep")
+    assert single["x"] is None and single["paired_diff_s"] == pytest.approx(-3.0)
+    assert module.main([str(stored), str(variant), "--method", "ep"]) == 0
+    assert "| - | 1 | 40.00 | 37.00 | -3.00" in capsys.readouterr().out

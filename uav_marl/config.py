@@ -264,7 +264,7 @@ class EnvConfig:
     fail_penalty: float = spec(-100.0, "r_fail when T_max is reached with data left, eq. (16)", low=-1e9, high=0)
     out_of_area_penalty: float = spec(-10.0, "r_penalty when a move would leave the area, eq. (19)", low=-1e9, high=0)
     placement_seed: int = spec(0, "seed of the fixed user placement (when user_positions_m is not given)", low=0,
-                           high=2**63 - 1)
+                               high=2**63 - 1)
     user_positions_m: tuple[tuple[float, float], ...] | None = spec(
         None, "explicit user positions [[x, y], ...] inside the area; None draws them from placement_seed",
         low=0, high=1e5)

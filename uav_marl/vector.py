@@ -155,6 +155,7 @@ class UAVSemComVector:
         self.autoreset = autoreset
         self.agents: tuple[str, ...] = LAYOUTS[layout]
         self._obs_spaces, self._act_spaces, self.state_space = build_spaces(self.config, layout)
+        self._power_entries = power_entries(layout, self.config.num_users)
         cfg = self.config
         self._n, self._m = cfg.num_users, cfg.num_channels
         self._weights = cfg.quality_weights
@@ -307,7 +308,7 @@ class UAVSemComVector:
         eta = eta_from_action(cont[:, :n], cfg.eta_min)
         move = move_from_action(cont[:, -2:], cfg.max_move_m)
         if self.layout == "hybrid":
-            power = power_from_action(cont[:, n:2 * n], cfg.max_power_w)
+            power = power_from_action(cont[:, self._power_entries[CONTINUOUS_AGENT]], cfg.max_power_w)
         elif self.layout == "triple":
             power = power_from_action(self._continuous(POWER_AGENT, actions[POWER_AGENT]), cfg.max_power_w)
         else:  # Equal Power benchmark: every user at P_max.

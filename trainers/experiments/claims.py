@@ -34,7 +34,7 @@ import numpy as np
 
 from trainers.experiments.spec import EXPERIMENTS, LABELS, PAPER_BUDGET_METHODS, RL_METHODS, Experiment, load_experiment
 from trainers.experiments.store import history_columns, read_summary, to_float
-from trainers.experiments.summary import PLANNER_GAPS_PCT, matching_runs, summary_row
+from trainers.experiments.summary import PLANNER_GAPS_PCT, matching_runs, time_to_planner_rows
 from uav_marl.stats import sample_stats
 
 #: Fig. 4 of the paper stops at N = 8; the sweep's N = 12, 16 go beyond it.
@@ -270,15 +270,13 @@ def time_to_planner_claim(experiment: Experiment, out_root: Path) -> Claim:
 
     parts, flags = [], []
     for method in experiment.spec.methods:
-        if method not in RL_METHODS or summary_row(rows, method, f"reached_planner_{PLANNER_GAPS_PCT[0]}pct") is None:
+        gaps = time_to_planner_rows(rows, method) if method in RL_METHODS else []
+        if not gaps or gaps[0][0] != PLANNER_GAPS_PCT[0]:
             continue
         cells = []
-        for gap in PLANNER_GAPS_PCT:
-            reached = summary_row(rows, method, f"reached_planner_{gap}pct")
+        for gap, reached, steps, wall in gaps:
             if gap == PLANNER_GAPS_PCT[0]:
                 flags.append(reached["mean"] == 1.0)
-            steps = summary_row(rows, method, f"global_step_to_planner_{gap}pct")
-            wall = summary_row(rows, method, f"wall_time_s_to_planner_{gap}pct")
             where = "" if steps is None else (f" at {_fmt(steps['mean'] / 1e3, steps['ci95'] / 1e3)} k steps, "
                                               f"{_fmt(wall['mean'], wall['ci95'])} s")
             cells.append(f"{gap}%: {reached['mean']:.0%} of {int(reached['n'])} seeds{where}")

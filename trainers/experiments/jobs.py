@@ -64,7 +64,7 @@ class Job:
         if self.method in RL_METHODS:
             # holds layout, seed and the episode budget
             payload.update(train={key: value for key, value in self.train.items()
-                                  if ADDED_SINCE_SCHEMA_1.get(key, object()) != value})
+                                  if not (key in ADDED_SINCE_SCHEMA_1 and value == ADDED_SINCE_SCHEMA_1[key])})
         text = json.dumps(payload, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from trainers.experiments.spec import BASELINE_METHODS, LABELS, REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import to_float
-from trainers.experiments.summary import PLANNER_GAPS_PCT, summary_row
+from trainers.experiments.summary import summary_row, time_to_planner_rows
 from uav_marl import physics
 from uav_marl.actions import best_model_scale
 from uav_marl.config import EnvConfig
@@ -237,12 +237,7 @@ def _time_to_planner(rows: list[dict[str, Any]], method: str) -> str:
     """Legend text: per gap of PLANNER_GAPS_PCT the share of seeds whose curve gets within it of
     the planner, and their mean env steps and seconds to get there."""
     parts = []
-    for gap in PLANNER_GAPS_PCT:
-        reached = summary_row(rows, method, f"reached_planner_{gap}pct")
-        if reached is None:
-            continue
-        steps = summary_row(rows, method, f"global_step_to_planner_{gap}pct")
-        wall = summary_row(rows, method, f"wall_time_s_to_planner_{gap}pct")
+    for gap, reached, steps, wall in time_to_planner_rows(rows, method):
         text = f"{gap}%: {reached['mean']:.0%}"
         if steps is not None and wall is not None:
             text += f" at {steps['mean'] / 1e6:.2f}M, {wall['mean']:.0f} s"

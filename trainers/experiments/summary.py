@@ -36,6 +36,19 @@ def summary_row(rows: list[dict[str, Any]], method: str, metric: str) -> dict[st
     return next((r for r in rows if r["method"] == method and r["metric"] == metric), None)
 
 
+def time_to_planner_rows(rows: list[dict[str, Any]],
+                         method: str) -> list[tuple[int, dict, dict | None, dict | None]]:
+    """Per gap p of PLANNER_GAPS_PCT that ``method``'s summary has: (p, its 'reached_planner_{p}pct'
+    row, its 'global_step_to_planner_{p}pct' and 'wall_time_s_to_planner_{p}pct' rows or None)."""
+    found = []
+    for gap in PLANNER_GAPS_PCT:
+        reached = summary_row(rows, method, f"reached_planner_{gap}pct")
+        if reached is not None:
+            found.append((gap, reached, summary_row(rows, method, f"global_step_to_planner_{gap}pct"),
+                          summary_row(rows, method, f"wall_time_s_to_planner_{gap}pct")))
+    return found
+
+
 def summarise_experiment(experiment: Experiment, out_dir: Path) -> list[dict[str, Any]]:
     """Summary rows (one per method, setting and metric) from the runs that match the spec."""
     grouped = matching_runs(experiment, out_dir)
