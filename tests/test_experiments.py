@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from trainers.experiments import cli, jobs, runner, spec, store
-from uav_marl.config import ConfigError
+from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.stats import sample_stats
 
 
@@ -245,3 +245,26 @@ def test_options_added_since_schema_1_change_the_hash_only_when_used():
         assert jobs.Job(**{**fields, "train": without}).config_hash == job.config_hash
     used = jobs.Job(**{**fields, "train": {**job.train, "initial_power": "max"}})
     assert used.config_hash != job.config_hash
+
+
+def test_power_options_do_not_hash_for_a_layout_without_powers():
+    """EP has no power entries: its job hash, and its untrained learners, are the same for every
+    initial_power; Hybrid's hash is not."""
+    torch = pytest.importorskip("torch")
+    from trainers.config import TrainConfig
+    from trainers.loop import build_learners
+
+    experiment = spec.load_experiment("users")
+    for method, same in (("ep", True), ("hybrid", False)):
+        job = next(j for j in jobs.make_jobs(experiment) if j.method == method)
+        fields = {f: getattr(job, f) for f in job.__dataclass_fields__}
+        hashes = {jobs.Job(**{**fields, "train": {**job.train, "initial_power": value}}).config_hash
+                  for value in ("mid", "max")}
+        assert (len(hashes) == 1) == same, method
+    env_config = EnvConfig(num_users=3)
+    weights = [build_learners(TrainConfig(layout="ep", initial_power=value), env_config)
+               for value in ("mid", "max")]
+    for agent, learner in weights[0].items():
+        maxed = weights[1][agent].actor.state_dict()
+        for name, mid in learner.actor.state_dict().items():
+            assert torch.equal(mid, maxed[name]), (agent, name)

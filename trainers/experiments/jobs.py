@@ -24,6 +24,7 @@ from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.evaluation import run_episodes
 from uav_marl.planning import mission_time_lower_bound_s
 from uav_marl.stats import mean_ci95
+from uav_marl.vector import power_entries
 
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
 #: Bump when the meaning of a job's result changes, so old rows stop matching.
@@ -35,6 +36,9 @@ HASHED_UNDER_SCHEMA_1_NAME = {"placement_seed": "layout_seed"}
 #: TrainConfig options added since schema 1, left out of the hash while they hold the value that
 #: trains as schema 1 did: a new option must not orphan the stored jobs that do not use it.
 ADDED_SINCE_SCHEMA_1 = {"initial_power": "mid"}
+#: TrainConfig options that act only on a layout's power entries, left out of the hash of a layout
+#: without any (EP): they cannot change its result, so EP's stored jobs hold for every value.
+POWER_OPTIONS = ("initial_power",)
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,10 +67,15 @@ class Job:
             payload.update(seed=self.seed, eval_episodes=self.eval_episodes, eval_seed=self.eval_seed)
         if self.method in RL_METHODS:
             # holds layout, seed and the episode budget
-            payload.update(train={key: value for key, value in self.train.items()
-                                  if not (key in ADDED_SINCE_SCHEMA_1 and value == ADDED_SINCE_SCHEMA_1[key])})
+            payload.update(train=self._hashed_train())
         text = json.dumps(payload, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def _hashed_train(self) -> dict[str, Any]:
+        has_powers = bool(power_entries(self.train["layout"], self.env["num_users"]))
+        return {key: value for key, value in self.train.items()
+                if not (key in ADDED_SINCE_SCHEMA_1 and value == ADDED_SINCE_SCHEMA_1[key])
+                and (has_powers or key not in POWER_OPTIONS)}
 
     @property
     def label(self) -> str:
