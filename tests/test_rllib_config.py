@@ -75,6 +75,7 @@ def test_budget_and_envs_per_runner():
 @pytest.mark.parametrize("override", ["train.clip_vloss=true", "train.target_kl=0.02", "train.norm_adv=false",
                                       "train.utility_advantage=true", "train.potential_shaping=10",
                                       "train.normalize_obs=true", "train.squash_actions=true",
+                                      "train.squash_model_scales=true", "train.model_scale_log_std_init=-2",
                                       "train.channel_head=per_user", "train.initial_power=max"])
 def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
     train, _ = rllib_configs("--set", override)

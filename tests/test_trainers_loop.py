@@ -218,6 +218,42 @@ def test_per_user_channel_head_trains_and_needs_the_factorised_channel_action():
 
 
 @pytest.mark.parametrize("layout", ["hybrid", "triple", "ep"])
+def test_squash_model_scales_squashes_the_continuous_agents_etas_only(layout):
+    from trainers.loop import build_learners
+
+    env_config = EnvConfig(num_users=3)
+    learners = build_learners(TrainConfig(layout=layout, squash_model_scales=True), env_config)
+    for agent, learner in learners.items():
+        squash = getattr(learner.actor, "squash", None)
+        if agent == "continuous_agent":
+            dims = learner.action_space.shape[0]
+            assert squash.tolist() == [True] * 3 + [False] * (dims - 3)
+        else:
+            assert squash is None, agent
+
+
+@pytest.mark.parametrize("state_dependent_std", [False, True])
+def test_model_scale_log_std_init_starts_the_etas_only(state_dependent_std):
+    from trainers.loop import build_learners
+
+    env_config = EnvConfig(num_users=3)
+    config = TrainConfig(model_scale_log_std_init=-2.0, state_dependent_std=state_dependent_std)
+    actor = build_learners(config, env_config)["continuous_agent"].actor
+    log_std = actor.log_std_head.bias if state_dependent_std else actor.log_std
+    expected = [-2.0] * 3 + [config.log_std_init] * (log_std.numel() - 3)
+    np.testing.assert_allclose(log_std.detach().numpy(), expected, rtol=1e-6)
+
+
+def test_resume_equals_uninterrupted_with_squashed_model_scales(tmp_path):
+    config = tiny(squash_model_scales=True, model_scale_log_std_init=-2.0)
+    whole = train(config, EASY, out_dir=tmp_path / "whole")
+    train(config, EASY, out_dir=tmp_path / "part", stop_after_updates=2)
+    resumed = train(config, EASY, out_dir=tmp_path / "part", resume=True)
+    assert np.array_equal(whole.history["return/continuous_agent"], resumed.history["return/continuous_agent"])
+    assert_same_learners(whole.learners, resumed.learners)
+
+
+@pytest.mark.parametrize("layout", ["hybrid", "triple", "ep"])
 def test_initial_power_max_starts_every_user_at_p_max(layout):
     """initial_power 'max': the untrained policy's mean powers decode to P_max (the env's own decoder),
     the other entries stay at the zero-mean start; 'mid' keeps CleanRL's zero-mean head (P_max / 2)."""
@@ -227,8 +263,11 @@ def test_initial_power_max_starts_every_user_at_p_max(layout):
     env_config = EnvConfig(num_users=3)
     sim = UAVSemComVector(4, layout, env_config)
     obs, _ = sim.reset(seed=0)
-    for initial_power, expected_w in (("max", env_config.max_power_w), ("mid", env_config.max_power_w / 2)):
-        learners = build_learners(TrainConfig(layout=layout, initial_power=initial_power), env_config)
+    for initial_power, squash, expected_w in (("max", False, env_config.max_power_w),
+                                              ("max", True, env_config.max_power_w),
+                                              ("mid", False, env_config.max_power_w / 2)):
+        learners = build_learners(TrainConfig(layout=layout, initial_power=initial_power, squash_actions=squash),
+                                  env_config)
         actions = {agent: learner.predict(obs[agent], deterministic=True) for agent, learner in learners.items()}
         decoded = sim.decode_actions(actions)
         tolerance = 0.05 * env_config.max_power_w

@@ -278,6 +278,42 @@ def test_squashed_learner_sends_tanh_of_its_sample_into_the_space():
     assert np.all(space.low <= env_action) and np.all(env_action <= space.high)
 
 
+def test_partly_squashed_gaussian_is_tanh_on_the_masked_dimensions_and_gaussian_on_the_others():
+    """squash_model_scales: the masked dimensions are tanh-squashed Gaussians, the others plain
+    Gaussians; log-prob and entropy are the sums of the two kinds, by hand (torch's distributions)."""
+    mean = torch.tensor([[0.3, -1.2, 2.0]], dtype=torch.float64)
+    log_std = torch.tensor([-0.5, 0.2, 0.0], dtype=torch.float64)
+    mask = torch.tensor([True, False, True])
+    dist = DiagGaussianDist(mean, log_std, squash=mask)
+    u = torch.tensor([[0.1, -2.5, 4.0]], dtype=torch.float64)
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    squashed = torch.distributions.TransformedDistribution(normal, [torch.distributions.transforms.TanhTransform()])
+    by_hand = squashed.log_prob(torch.tanh(u))[0, mask].sum() + normal.log_prob(u)[0, ~mask].sum()
+    assert dist.log_prob(u).item() == pytest.approx(by_hand.item(), rel=1e-9)
+    draws = squashed.sample((400_000,)).clamp(-1 + 1e-12, 1 - 1e-12)
+    monte_carlo = -squashed.log_prob(draws)[..., 0, mask].sum(-1).mean().item()
+    gaussian = normal.entropy()[0, ~mask].sum().item()
+    assert dist.entropy().item() == pytest.approx(monte_carlo + gaussian, abs=0.01)
+    # no mask (False or None) is the plain Gaussian
+    for none in (None, False):
+        plain = DiagGaussianDist(mean, log_std, squash=none)
+        assert plain.log_prob(u).item() == pytest.approx(normal.log_prob(u).sum().item(), rel=1e-12)
+
+
+def test_squash_model_scales_squashes_only_the_model_scale_dims():
+    space = spaces.Box(np.array([0.0, -1.0], np.float32), np.array([4.0, 1.0], np.float32))
+    torch.manual_seed(0)
+    learner = PPOLearner(spaces.Box(-1, 1, (3,), np.float32), space,
+                         TrainConfig(num_envs=2, rollout_steps=2, num_minibatches=1, log_std_init=1.5,
+                                     squash_model_scales=True), seed=3, model_scale_dims=1)
+    env_action = learner.act(np.zeros((256, 3), np.float32))
+    stored = learner._actions[-1].numpy()
+    np.testing.assert_allclose(env_action[:, 0], 2.0 * (np.tanh(stored[:, 0]) + 1.0), atol=1e-6)
+    np.testing.assert_allclose(env_action[:, 1], np.clip(stored[:, 1], -1.0, 1.0), atol=0)
+    assert np.any(np.abs(stored[:, 1]) > 1.0)  # the clip was exercised
+    assert np.all(space.low <= env_action) and np.all(env_action <= space.high)
+
+
 def test_per_user_channel_head_scores_each_pair_with_one_shared_scorer():
     n, m = 3, 2
     actor = Actor(n + n * m + 1, spaces.MultiDiscrete([m + 1] * n), TrainConfig(hidden_sizes=(8,)), (n, m))

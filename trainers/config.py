@@ -87,6 +87,9 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP", low=1)
     activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
     log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=-20, high=2)
+    model_scale_log_std_init: float | None = _spec(None, "initial log standard deviation of the continuous "
+                                                   "agent's N model-scale entries (eta); null: log_std_init",
+                                                   low=-20, high=2)
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
@@ -96,6 +99,9 @@ class TrainConfig:
                                "experiments' figures so far)", choices=("mid", "max"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
                                  "instead of a Gaussian clipped into the space: reaches the bounds smoothly")
+    squash_model_scales: bool = _spec(False, "the continuous agent's N model-scale entries (eta) alone are tanh(u), "
+                                      "u Gaussian (log-probs with the tanh Jacobian); its powers and move stay "
+                                      "clipped Gaussians: eta near 1 without the clip's pull to the bound")
     state_dependent_std: bool = _spec(False, "Gaussian log-std from a head on the actor features instead of "
                                       "a free parameter per dimension")
 

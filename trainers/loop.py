@@ -51,6 +51,7 @@ from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector, po
 
 # Fields that may differ between a checkpoint and the run resuming it.
 RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every")
+SQUASHED_TOP = 3.0
 RECENT_EPISODES = 100
 
 
@@ -100,7 +101,8 @@ def initial_action_mean(train_config: TrainConfig, agent: str, action_space: Any
     if train_config.initial_power == "mid" or entries is None:
         return None
     mean = np.zeros(action_space.shape, np.float32)
-    mean[entries] = 1.0  # the top of [-1, 1]: P_max
+    # The top of [-1, 1], P_max; tanh never reaches 1, so a squashed head starts at tanh(3) = 0.995.
+    mean[entries] = SQUASHED_TOP if train_config.squash_actions else 1.0
     return mean
 
 
@@ -125,7 +127,8 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
             learners[agent] = custom[agent]
         else:
             # The first N entries of the continuous action are the model scales eta_n.
-            utility_dims = env_config.num_users if train_config.utility_advantage and agent == CONTINUOUS_AGENT else 0
+            etas = env_config.num_users if agent == CONTINUOUS_AGENT else 0
+            utility_dims = etas if train_config.utility_advantage else 0
             per_user = train_config.channel_head == "per_user" and agent == CHANNEL_AGENT
             action_space = probe.action_space(agent)
             learners[agent] = PPOLearner(probe.observation_space(agent), action_space,
@@ -133,7 +136,8 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
                                          user_channels=(env_config.num_users, env_config.num_channels)
                                          if per_user else None,
                                          initial_mean=initial_action_mean(train_config, agent, action_space,
-                                                                          env_config.num_users))
+                                                                          env_config.num_users),
+                                         model_scale_dims=etas)
     return learners
 
 

@@ -13,9 +13,10 @@ never share randomness or parameters. The policy head follows the agent's action
                      actor features (``state_dependent_std``); summed over dimensions
 ===================  ==================================================================
 
-The env receives Box actions clipped into the space (or tanh-squashed, ``squash_actions``); the
-learner keeps the unclipped (pre-squash) sample, so the log-probability of the action it learns
-from is the one it drew.
+The env receives Box actions clipped into the space, or tanh-squashed (every entry with
+``squash_actions``, the continuous agent's model scales with ``squash_model_scales``); the learner
+keeps the unclipped (pre-squash) sample, so the log-probability of the action it learns from is the
+one it drew.
 
 The learner interface the rollout loop relies on (see :class:`trainers.learner.Learner`):
 ``act(obs) -> env action`` (explore and remember), ``observe(reward, terminated, truncated,
@@ -92,16 +93,18 @@ class RaggedCategoricalDist:
 class DiagGaussianDist:
     """Diagonal Gaussian over the last axis; log-probs and entropies summed over dimensions.
 
-    With ``squash`` the env action is a = tanh(u) for u ~ N(mu, sigma^2): samples and stored actions
-    are u, and the log-density of a is log N(u) - sum log(1 - tanh(u)^2) (the change of variables).
-    The correction depends on u alone, so PPO's ratios are those of the Gaussian; the entropy of a is
-    H(u) + E[log(1 - tanh(u)^2)], with the expectation by 32-point Gauss-Hermite quadrature.
+    ``squash`` (True: every dimension; a (D,) bool mask: those dimensions; None or False: none) makes
+    the env action of a squashed dimension a = tanh(u) for u ~ N(mu, sigma^2): samples and stored
+    actions are u, and the log-density of a is log N(u) - log(1 - tanh(u)^2) (the change of
+    variables). The correction depends on u alone, so PPO's ratios are those of the Gaussian; the
+    entropy of a is H(u) + E[log(1 - tanh(u)^2)], the expectation by 32-point Gauss-Hermite quadrature.
     """
 
-    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor, squash: bool = False) -> None:
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor,
+                 squash: bool | torch.Tensor | None = None) -> None:
         self.mean = mean
         self.log_std = log_std.expand_as(mean)
-        self.squash = squash
+        self.squash = None if squash is None or squash is False else squash
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
         return self.log_prob_dims(action).sum(-1)
@@ -110,16 +113,22 @@ class DiagGaussianDist:
         """(..., D) log-density of each dimension (they are independent)."""
         z = (action - self.mean) * torch.exp(-self.log_std)
         log_density = -0.5 * z * z - self.log_std - _HALF_LOG_2PI
-        return log_density - _log_tanh_jacobian(action) if self.squash else log_density
+        if self.squash is None:
+            return log_density
+        return log_density - self._masked(_log_tanh_jacobian(action))
 
     def entropy(self) -> torch.Tensor:
         gaussian = 0.5 + _HALF_LOG_2PI + self.log_std
-        if not self.squash:
+        if self.squash is None:
             return gaussian.sum(-1)
         nodes, weights = _gauss_hermite(self.mean.dtype)
         u = self.mean.unsqueeze(-1) + math.sqrt(2.0) * torch.exp(self.log_std).unsqueeze(-1) * nodes
         expected_log_jacobian = (_log_tanh_jacobian(u) * weights).sum(-1) / math.sqrt(math.pi)
-        return (gaussian + expected_log_jacobian).sum(-1)
+        return (gaussian + self._masked(expected_log_jacobian)).sum(-1)
+
+    def _masked(self, per_dim: torch.Tensor) -> torch.Tensor:
+        """``per_dim`` on the squashed dimensions, 0 on the others."""
+        return per_dim if self.squash is True else torch.where(self.squash, per_dim, torch.zeros_like(per_dim))
 
     def sample(self, generator: torch.Generator | None) -> torch.Tensor:
         noise = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype)
@@ -144,10 +153,10 @@ def _gauss_hermite(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
-def layer_init(layer: nn.Linear, gain: float = math.sqrt(2.0), bias: float = 0.0) -> nn.Linear:
-    """Orthogonal weights with ``gain``, constant bias (the standard PPO initialisation)."""
+def layer_init(layer: nn.Linear, gain: float = math.sqrt(2.0)) -> nn.Linear:
+    """Orthogonal weights with ``gain``, zero bias (the standard PPO initialisation)."""
     nn.init.orthogonal_(layer.weight, gain)
-    nn.init.constant_(layer.bias, bias)
+    nn.init.zeros_(layer.bias)
     return layer
 
 
@@ -158,6 +167,25 @@ def mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> tuple[nn.Seque
         layers += [layer_init(nn.Linear(in_dim, width)), act()]
         in_dim = width
     return nn.Sequential(*layers), in_dim
+
+
+def squash_mask(config: TrainConfig, dim: int, model_scale_dims: int = 0) -> bool | torch.Tensor | None:
+    """Which of a Box action's ``dim`` entries are tanh-squashed: all with ``squash_actions``, the
+    first ``model_scale_dims`` (the etas) with ``squash_model_scales``, else none."""
+    if config.squash_actions:
+        return True
+    if not (config.squash_model_scales and model_scale_dims):
+        return None
+    return torch.arange(dim) < model_scale_dims
+
+
+def initial_log_std(config: TrainConfig, dim: int, model_scale_dims: int = 0) -> torch.Tensor:
+    """(dim,) starting log std: ``log_std_init``, and ``model_scale_log_std_init`` on the first
+    ``model_scale_dims`` entries (the etas) where it is set."""
+    log_std = torch.full((dim,), float(config.log_std_init))
+    if config.model_scale_log_std_init is not None:
+        log_std[:model_scale_dims] = float(config.model_scale_log_std_init)
+    return log_std
 
 
 class Actor(nn.Module):
@@ -172,7 +200,8 @@ class Actor(nn.Module):
     """
 
     def __init__(self, obs_dim: int, action_space: spaces.Space, config: TrainConfig,
-                 user_channels: tuple[int, int] | None = None, initial_mean: np.ndarray | None = None) -> None:
+                 user_channels: tuple[int, int] | None = None, initial_mean: np.ndarray | None = None,
+                 model_scale_dims: int = 0) -> None:
         super().__init__()
         self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
         self.kind: str
@@ -190,14 +219,17 @@ class Actor(nn.Module):
             if len(action_space.shape) != 1:
                 raise ValueError("Box action spaces must be one-dimensional")
             self.kind = "gaussian"
-            self.squash = config.squash_actions
             dim = int(action_space.shape[0])
+            self.squash = squash_mask(config, dim, model_scale_dims)
             out = dim
             self.state_dependent_std = config.state_dependent_std
+            log_std = initial_log_std(config, dim, model_scale_dims)
             if self.state_dependent_std:
-                self.log_std_head = layer_init(nn.Linear(width, dim), 0.01, config.log_std_init)
+                self.log_std_head = layer_init(nn.Linear(width, dim), 0.01)
+                with torch.no_grad():
+                    self.log_std_head.bias.copy_(log_std)
             else:
-                self.log_std = nn.Parameter(torch.full((dim,), float(config.log_std_init)))
+                self.log_std = nn.Parameter(log_std)
         else:
             raise TypeError(f"unsupported action space {action_space!r}")
         # Small last layer: the initial policy is close to uniform / zero-mean.
@@ -350,16 +382,18 @@ class PPOLearner:
         seed: seeds this learner's ``torch.Generator``; network initialisation uses the global
             torch RNG, which the loop seeds once.
         initial_mean: (A,) starting mean of a Box action (the head's bias; its weights start near
-            0), in the action space's units; None starts at 0.
+            0), in the action space's units (before the tanh on squashed entries); None starts at 0.
+        model_scale_dims: how many leading entries of a Box action are model scales (eta): tanh-squashed
+            with ``squash_model_scales``, their log std started at ``model_scale_log_std_init``.
     """
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Space, config: TrainConfig,
                  seed: int = 0, utility_dims: int = 0, user_channels: tuple[int, int] | None = None,
-                 initial_mean: np.ndarray | None = None) -> None:
+                 initial_mean: np.ndarray | None = None, model_scale_dims: int = 0) -> None:
         self.config = config
         self.action_space = action_space
         self.obs_dim = int(np.prod(observation_space.shape))
-        self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean)
+        self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean, model_scale_dims)
         self.critic = Critic(self.obs_dim, config)
         self.is_box = isinstance(action_space, spaces.Box)
         if utility_dims and not (self.is_box and 0 < utility_dims < int(action_space.shape[0])):
@@ -397,9 +431,13 @@ class PPOLearner:
 
     def _to_env(self, action: torch.Tensor) -> np.ndarray:
         if self.is_box:
-            if self.config.squash_actions:  # tanh(u) in (-1, 1), mapped onto [low, high]
-                return (self._low + 0.5 * (torch.tanh(action) + 1.0) * (self._high - self._low)).numpy()
-            return torch.clamp(action, self._low, self._high).numpy()
+            squash = self.actor.squash
+            clipped = torch.clamp(action, self._low, self._high) if squash is not True else None
+            if squash is None:
+                return clipped.numpy()
+            # tanh(u) in (-1, 1), mapped onto [low, high]
+            squashed = self._low + 0.5 * (torch.tanh(action) + 1.0) * (self._high - self._low)
+            return (squashed if squash is True else torch.where(squash, squashed, clipped)).numpy()
         out = action.numpy().astype(np.int64)
         return out[..., 0] if isinstance(self.action_space, spaces.Discrete) else out
 

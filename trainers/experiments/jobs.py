@@ -35,7 +35,8 @@ EVAL_SEED_STRIDE = 10**6
 HASHED_UNDER_SCHEMA_1_NAME = {"placement_seed": "layout_seed"}
 #: TrainConfig options added since schema 1, left out of the hash while they hold the value that
 #: trains as schema 1 did: a new option must not orphan the stored jobs that do not use it.
-ADDED_SINCE_SCHEMA_1 = {"initial_power": "mid"}
+ADDED_SINCE_SCHEMA_1 = {"initial_power": "mid", "squash_model_scales": False,
+                        "model_scale_log_std_init": None}
 #: TrainConfig options that act only on a layout's power entries, left out of the hash of a layout
 #: without any (EP): they cannot change its result, so EP's stored jobs hold for every value.
 POWER_OPTIONS = ("initial_power",)

@@ -21,7 +21,9 @@ def check_supported(train: TrainConfig) -> None:
     unsupported = {"clip_vloss": train.clip_vloss, "target_kl": train.target_kl is not None,
                    "norm_adv": not train.norm_adv, "utility_advantage": train.utility_advantage,
                    "potential_shaping": train.potential_shaping > 0.0, "normalize_obs": train.normalize_obs,
-                   "squash_actions": train.squash_actions, "channel_head": train.channel_head != "mlp",
+                   "squash_actions": train.squash_actions, "squash_model_scales": train.squash_model_scales,
+                   "model_scale_log_std_init": train.model_scale_log_std_init is not None,
+                   "channel_head": train.channel_head != "mlp",
                    "initial_power": train.initial_power != "mid"}
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
@@ -29,7 +31,8 @@ def check_supported(train: TrainConfig) -> None:
                           "has no KL early stop, always standardises advantages, has one advantage per agent, "
                           "learns from the env's rewards with its own networks and clipped Gaussians); use the "
                           "native trainer or clip_vloss false, target_kl null, norm_adv true, utility_advantage "
-                          "false, potential_shaping 0, normalize_obs false, squash_actions false, channel_head mlp, "
+                          "false, potential_shaping 0, normalize_obs false, squash_actions false, "
+                          "squash_model_scales false, model_scale_log_std_init null, channel_head mlp, "
                           "initial_power mid")
 
 

@@ -29,9 +29,11 @@ reward_scale: 0.1  # rewards are multiplied by this before learning (returns of 
 hidden_sizes: [64, 64]  # hidden layer widths of every actor and critic MLP; allowed [1, inf)
 activation: tanh  # hidden activation; allowed one of 'tanh', 'relu'
 log_std_init: -0.5  # initial log standard deviation of the Gaussian heads; allowed [-20, 2]
+model_scale_log_std_init: null  # initial log standard deviation of the continuous agent's N model-scale entries (eta); null: log_std_init; allowed [-20, 2]
 channel_head: per_user  # channel agent's head: 'mlp' (a linear layer per user and channel) or 'per_user' (one scorer shared by every user-channel pair; factorised channels only); allowed one of 'mlp', 'per_user'
 initial_power: max  # where the power dimensions' mean starts: 'max' (the head's bias at the top of the range, P_max: the equal-power point, which the planner finds optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the experiments' figures so far); allowed one of 'mid', 'max'
 squash_actions: false  # Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), instead of a Gaussian clipped into the space: reaches the bounds smoothly; allowed any value
+squash_model_scales: false  # the continuous agent's N model-scale entries (eta) alone are tanh(u), u Gaussian (log-probs with the tanh Jacobian); its powers and move stay clipped Gaussians: eta near 1 without the clip's pull to the bound; allowed any value
 state_dependent_std: false  # Gaussian log-std from a head on the actor features instead of a free parameter per dimension; allowed any value
 checkpoint_every: 25  # updates between two checkpoints (one is always written at the end); allowed [1, inf)
 torch_threads: 1  # torch intra-op threads (small MLPs: 1 is fastest on 2 cores); allowed [1, 256]
