@@ -96,3 +96,20 @@ def test_paired_benchmark_pairs_a_variant_with_the_stored_rows_by_seed(tmp_path,
     assert single["x"] is None and single["paired_diff_s"] == pytest.approx(-3.0)
     assert module.main([str(stored), str(variant), "--method", "ep"]) == 0
     assert "| - | 1 | 40.00 | 37.00 | -3.00" in capsys.readouterr().out
+
+
+def test_eta_bias_vanishes_without_noise_and_pushes_to_the_bound_with_it():
+    """With almost no noise the noise-optimal mean is eta* (to the grid's step); with a wide clipped
+    Gaussian at lambda = 0.8 it is the bound eta = 1 (eta* = 0.937: error eta* - 1 away)."""
+    from uav_marl.actions import best_model_scale
+    from uav_marl.config import EnvConfig
+
+    module = _load("eta_bias")
+    draws = np.random.default_rng(0).standard_normal(2000)
+    grid = np.linspace(-1.0, 1.0, 2001)
+    for lam in (0.2, 0.5, 0.8):
+        config = EnvConfig(num_users=3, quality_weight=lam)
+        assert abs(module.noise_optimal_eta_error(config, 1e-6, "clip", draws, grid)) < 1e-3
+    config = EnvConfig(num_users=3, quality_weight=0.8)
+    wide = module.noise_optimal_eta_error(config, 0.5, "clip", draws, np.linspace(-2.0, 3.0, 501))
+    assert wide == pytest.approx(1.0 - best_model_scale(config), abs=1e-9)
