@@ -40,7 +40,7 @@ VARIANTS: dict[str, dict] = {
     "initial_power_mid": {"initial_power": "mid"},
     "update_epochs_2": {"update_epochs": 2},
     "squash_model_scales": {"squash_model_scales": True},
-    "model_scale_log_std_-2.3": {"model_scale_log_std_init": -2.3},
+    "model_scale_log_std_init_null": {"model_scale_log_std_init": None},
 }
 SETTINGS: dict[str, dict] = {
     "n5": {"num_users": 5},

@@ -87,9 +87,11 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP", low=1)
     activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
     log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=-20, high=2)
-    model_scale_log_std_init: float | None = _spec(None, "initial log standard deviation of the continuous "
-                                                   "agent's N model-scale entries (eta); null: log_std_init",
-                                                   low=-20, high=2)
+    model_scale_log_std_init: float | None = _spec(-2.3, "initial log standard deviation of the continuous "
+                                                   "agent's N model-scale entries (eta): -2.3 is sigma 0.10 of "
+                                                   "the [-1, 1] range, so the exploration noise does not pull "
+                                                   "the mean to the bound eta = 1 (benchmarks/eta_bias.py); "
+                                                   "null: log_std_init", low=-20, high=2)
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
@@ -139,7 +141,8 @@ class TrainConfig:
 # Learner options RLlib's PPO has no counterpart for. A --backend rllib run starts from these values
 # instead of the native defaults; choosing the native ones explicitly there is refused
 # (trainers.rllib.algorithm.check_supported).
-RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False, "initial_power": "mid"}
+RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False, "initial_power": "mid",
+                                     "model_scale_log_std_init": None}
 
 
 def field_docs() -> list[tuple[str, Any, str, str]]:

@@ -39,6 +39,7 @@ sweep_values:
 - 150
 title: Mission time vs data size per user (N = 8, lambda = 0.5)
 train:
+  model_scale_log_std_init: null  # as when it was measured (the default then)
   initial_power: max
   num_envs: 32
   rollout_steps: 64

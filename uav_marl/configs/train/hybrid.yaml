@@ -30,7 +30,7 @@ reward_scale: 0.1  # rewards are multiplied by this before learning (returns of 
 hidden_sizes: [64, 64]  # hidden layer widths of every actor and critic MLP; allowed [1, inf)
 activation: tanh  # hidden activation; allowed one of 'tanh', 'relu'
 log_std_init: -0.5  # initial log standard deviation of the Gaussian heads; allowed [-20, 2]
-model_scale_log_std_init: null  # initial log standard deviation of the continuous agent's N model-scale entries (eta); null: log_std_init; allowed [-20, 2]
+model_scale_log_std_init: -2.3  # initial log standard deviation of the continuous agent's N model-scale entries (eta): -2.3 is sigma 0.10 of the [-1, 1] range, so the exploration noise does not pull the mean to the bound eta = 1 (benchmarks/eta_bias.py); null: log_std_init; allowed [-20, 2]
 channel_head: per_user  # channel agent's head: 'mlp' (a linear layer per user and channel) or 'per_user' (one scorer shared by every user-channel pair; factorised channels only); allowed one of 'mlp', 'per_user'
 initial_power: max  # where the power dimensions' mean starts: 'max' (the head's bias at the top of the range, P_max: the equal-power point, which the planner finds optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the experiments' figures so far); allowed one of 'mid', 'max'
 squash_actions: false  # Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), instead of a Gaussian clipped into the space: reaches the bounds smoothly; allowed any value
