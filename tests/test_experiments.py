@@ -239,12 +239,12 @@ def test_renamed_env_fields_hash_under_their_schema_1_name():
 def test_options_added_since_schema_1_change_the_hash_only_when_used():
     job = next(j for j in jobs.make_jobs(spec.load_experiment("users")) if j.method == "hybrid")
     fields = {f: getattr(job, f) for f in job.__dataclass_fields__}
-    for option, schema_1_value in jobs.ADDED_SINCE_SCHEMA_1.items():
-        assert job.train[option] == schema_1_value
-        without = {k: v for k, v in job.train.items() if k != option}
-        assert jobs.Job(**{**fields, "train": without}).config_hash == job.config_hash
-    used = jobs.Job(**{**fields, "train": {**job.train, "initial_power": "max"}})
-    assert used.config_hash != job.config_hash
+    schema_1 = jobs.Job(**{**fields, "train": {**job.train, **jobs.ADDED_SINCE_SCHEMA_1}})
+    without_added = {k: v for k, v in job.train.items() if k not in jobs.ADDED_SINCE_SCHEMA_1}
+    assert jobs.Job(**{**fields, "train": without_added}).config_hash == schema_1.config_hash
+    for option, other in (("initial_power", "max"), ("squash_model_scales", True), ("model_scale_log_std_init", -2.0)):
+        used = jobs.Job(**{**fields, "train": {**schema_1.train, option: other}})
+        assert used.config_hash != schema_1.config_hash, option
 
 
 def test_power_options_do_not_hash_for_a_layout_without_powers():

@@ -98,7 +98,7 @@ class TrainConfig:
     initial_power: str = _spec("max", "where the power dimensions' mean starts: 'max' (the head's bias at "
                                "the top of the range, P_max: the equal-power point, which the planner finds "
                                "optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the "
-                               "experiments' figures so far)", choices=("mid", "max"))
+                               "earlier behaviour)", choices=("mid", "max"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
                                  "instead of a Gaussian clipped into the space: reaches the bounds smoothly")
     squash_model_scales: bool = _spec(False, "the continuous agent's N model-scale entries (eta) alone are tanh(u), "
