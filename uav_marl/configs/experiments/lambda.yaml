@@ -20,8 +20,6 @@ env:
 train:
   num_envs: 32
   rollout_steps: 64
-  initial_power: mid  # the sweep in results/ was run so; 'max' (the trainer's default since) needs a rerun
-  model_scale_log_std_init: null  # as in results/: the eta entries' log std started at log_std_init (-2.3, the default since, needs a rerun)
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots
