@@ -18,8 +18,7 @@ import argparse
 
 import numpy as np
 
-from uav_marl import physics
-from uav_marl.actions import best_model_scale, eta_from_action
+from uav_marl.actions import best_model_scale, eta_from_action, model_scale_utility
 from uav_marl.config import EnvConfig
 
 ACTION_MAPS = {"clip": lambda a: np.clip(a, -1.0, 1.0), "tanh": np.tanh}
@@ -28,15 +27,9 @@ ACTION_MAPS = {"clip": lambda a: np.clip(a, -1.0, 1.0), "tanh": np.tanh}
 def noise_optimal_eta_error(config: EnvConfig, sigma: float, action_map: str, draws: np.ndarray,
                             mean_grid: np.ndarray) -> float:
     """eta(map(mu_best)) - eta*, mu_best maximising the mean utility over ``mu + sigma * draws``."""
-    full_scale_energy_j = float(physics.computation_energy_j(1.0, *config.energy_args))
     squash = ACTION_MAPS[action_map]
-
-    def utility(eta: np.ndarray) -> np.ndarray:
-        quality = physics.reconstruction_quality(eta, config.quality_weights)
-        return physics.semantic_utility(quality, full_scale_energy_j * eta * eta, config.quality_weight)
-
     actions = squash(mean_grid[:, None] + sigma * draws[None, :])
-    expected = utility(eta_from_action(actions, config.eta_min)).mean(axis=1)
+    expected = model_scale_utility(eta_from_action(actions, config.eta_min), config).mean(axis=1)
     best_mean = mean_grid[int(np.argmax(expected))]
     return float(eta_from_action(squash(best_mean), config.eta_min) - best_model_scale(config))
 

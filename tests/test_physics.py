@@ -275,3 +275,14 @@ def test_optimal_model_scale_extremes():
     assert physics.optimal_model_scale(1.0, WEIGHTS, 0.19968, 0.05) == pytest.approx(1.0)
     assert physics.optimal_model_scale(0.0, WEIGHTS, 0.19968, 0.05) == pytest.approx(0.05)
     assert physics.optimal_model_scale(0.5, WEIGHTS, 0.19968, 0.3) >= 0.3
+
+
+def test_model_scale_utility_is_eq_11s_summand_with_eq_12s_energy_at_that_scale():
+    """E(1) eta^2 stands for eq. (12) at eta: check it against the energy computed at each eta."""
+    from uav_marl.actions import model_scale_utility
+
+    config = EnvConfig(quality_weight=0.3)
+    eta = np.array([0.05, 0.2, 0.61, 1.0])
+    direct = [config.quality_weight * physics.reconstruction_quality(e, config.quality_weights)
+              - (1 - config.quality_weight) * physics.computation_energy_j(e, *config.energy_args) for e in eta]
+    np.testing.assert_allclose(model_scale_utility(eta, config), direct, rtol=1e-12)

@@ -51,6 +51,8 @@ from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector, po
 
 # Fields that may differ between a checkpoint and the run resuming it.
 RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every")
+#: Where a tanh-squashed power entry starts for initial_power 'max': tanh never reaches the top of
+#: [-1, 1], and tanh(3) = 0.995 is P_max to within 0.25%.
 SQUASHED_TOP = 3.0
 RECENT_EPISODES = 100
 
@@ -101,8 +103,7 @@ def initial_action_mean(train_config: TrainConfig, agent: str, action_space: Any
     if train_config.initial_power == "mid" or entries is None:
         return None
     mean = np.zeros(action_space.shape, np.float32)
-    # The top of [-1, 1], P_max; tanh never reaches 1, so a squashed head starts at tanh(3) = 0.995.
-    mean[entries] = SQUASHED_TOP if train_config.squash_actions else 1.0
+    mean[entries] = SQUASHED_TOP if train_config.squash_actions else 1.0  # 1.0: the top of [-1, 1], P_max
     return mean
 
 

@@ -432,12 +432,13 @@ class PPOLearner:
     def _to_env(self, action: torch.Tensor) -> np.ndarray:
         if self.is_box:
             squash = self.actor.squash
-            clipped = torch.clamp(action, self._low, self._high) if squash is not True else None
             if squash is None:
-                return clipped.numpy()
+                return torch.clamp(action, self._low, self._high).numpy()
             # tanh(u) in (-1, 1), mapped onto [low, high]
             squashed = self._low + 0.5 * (torch.tanh(action) + 1.0) * (self._high - self._low)
-            return (squashed if squash is True else torch.where(squash, squashed, clipped)).numpy()
+            if squash is True:
+                return squashed.numpy()
+            return torch.where(squash, squashed, torch.clamp(action, self._low, self._high)).numpy()
         out = action.numpy().astype(np.int64)
         return out[..., 0] if isinstance(self.action_space, spaces.Discrete) else out
 

@@ -85,10 +85,19 @@ def box_to_index(x: np.ndarray, n: np.ndarray | int) -> np.ndarray:
     return np.minimum(scaled.astype(np.int64), n - 1)
 
 
+def _full_scale_energy_j(config: EnvConfig) -> float:
+    return float(physics.computation_energy_j(1.0, *config.energy_args))
+
+
+def model_scale_utility(eta: np.ndarray, config: EnvConfig) -> np.ndarray:
+    """Per-bit utility of model scale ``eta`` at the config's lambda (physics.model_scale_utility)."""
+    return physics.model_scale_utility(eta, config.quality_weight, config.quality_weights,
+                                       _full_scale_energy_j(config))
+
+
 def best_model_scale(config: EnvConfig) -> float:
     """eta* maximising the per-bit utility at the config's lambda (see physics.optimal_model_scale)."""
-    full_scale_energy_j = float(physics.computation_energy_j(1.0, *config.energy_args))
-    return physics.optimal_model_scale(config.quality_weight, config.quality_weights, full_scale_energy_j,
+    return physics.optimal_model_scale(config.quality_weight, config.quality_weights, _full_scale_energy_j(config),
                                        config.eta_min)
 
 

@@ -22,6 +22,7 @@ __all__ = [
     "rate_bps",
     "reconstruction_quality",
     "computation_energy_j",
+    "model_scale_utility",
     "optimal_model_scale",
 ]
 
@@ -222,6 +223,26 @@ def semantic_utility(quality: np.ndarray, energy_j: np.ndarray, quality_weight: 
     return lam * np.asarray(quality, dtype=np.float64) - (1.0 - lam) * np.asarray(energy_j, dtype=np.float64)
 
 
+def model_scale_utility(eta: np.ndarray, quality_weight: float, weights: tuple[float, float, float, float],
+                        energy_at_full_scale_j: float) -> np.ndarray:
+    """Per-bit utility of the model scale: lambda Q(eta) - (1 - lambda) E(eta), with E(eta) = E(1) eta^2.
+
+    The summand of eq. (11) with Q from eq. (2) and E from eq. (12), whose only eta-dependence is
+    the factor eta^2.
+
+    Args:
+        eta: (...) model scale in [eta_min, 1] (dimensionless).
+        quality_weight: lambda in [0, 1].
+        weights: (omega_1, omega_2, omega_3, omega_4) of Q(eta), eq. (2).
+        energy_at_full_scale_j: E(1), the computing energy at eta = 1, J.
+
+    Returns:
+        (...) utility (dimensionless; E enters in J, as in eq. (11)).
+    """
+    eta = np.asarray(eta, dtype=np.float64)
+    return semantic_utility(reconstruction_quality(eta, weights), energy_at_full_scale_j * eta * eta, quality_weight)
+
+
 def optimal_model_scale(quality_weight: float, weights: tuple[float, float, float, float],
                         energy_at_full_scale_j: float, eta_min: float) -> float:
     """eta* maximising the per-bit utility lambda Q(eta) - (1 - lambda) E(eta) over [eta_min, 1].
@@ -232,8 +253,7 @@ def optimal_model_scale(quality_weight: float, weights: tuple[float, float, floa
     fine grid is exact to 1e-9.
     """
     def utility(eta):
-        return semantic_utility(reconstruction_quality(eta, weights), energy_at_full_scale_j * eta * eta,
-                                quality_weight)
+        return model_scale_utility(eta, quality_weight, weights, energy_at_full_scale_j)
 
     grid = np.linspace(eta_min, 1.0, 20001)
     best = int(np.argmax(utility(grid)))
