@@ -496,3 +496,28 @@ def test_returned_arrays_are_not_overwritten_by_later_steps():
             np.testing.assert_array_equal(rewards[agent], rewards_c[agent])
         for key, value in info_c.items():
             np.testing.assert_array_equal(info[key], value, err_msg=key)
+
+
+@pytest.mark.parametrize("engine", ["kernel", "reference"])
+def test_set_data_bits_caps_running_episodes_and_starts_new_ones_with_the_new_data(engine):
+    sim = UAVSemComVector(3, "hybrid", {**EASY, "data_bits": 4e7}, engine=engine)
+    sim.reset(seed=5)
+    rng = np.random.default_rng(0)
+
+    def actions():
+        return {agent: np.stack([a[agent] for a in (random_actions(sim, rng) for _ in range(3))])
+                for agent in sim.agents}
+    sim.step(actions())
+    before = sim.remaining_bits.copy()
+    sim.set_data_bits(1e7)
+    assert sim.config.data_bits == 1e7
+    np.testing.assert_array_equal(sim.remaining_bits, np.minimum(before, 1e7))
+    obs, _, _, _, info = sim.step(actions())
+    # U_res / U of the new U, and the utility weight is delivered / new U
+    n = sim.config.num_users
+    np.testing.assert_allclose(obs[CHANNEL_AGENT][:, :n], sim.remaining_bits / 1e7, rtol=1e-6)
+    np.testing.assert_allclose(info["utility_weight"], info["delivered_bits"] / 1e7, rtol=1e-12)
+    sim.reset(seed=5)
+    np.testing.assert_array_equal(sim.remaining_bits, 1e7)
+    with pytest.raises(uav_marl.ConfigError, match="data_bits"):
+        sim.set_data_bits(0.0)

@@ -242,9 +242,20 @@ def test_options_added_since_schema_1_change_the_hash_only_when_used():
     schema_1 = jobs.Job(**{**fields, "train": {**job.train, **jobs.ADDED_SINCE_SCHEMA_1}})
     without_added = {k: v for k, v in job.train.items() if k not in jobs.ADDED_SINCE_SCHEMA_1}
     assert jobs.Job(**{**fields, "train": without_added}).config_hash == schema_1.config_hash
-    for option, other in (("initial_power", "max"), ("squash_model_scales", True), ("model_scale_log_std_init", -2.0)):
+    for option, other in (("initial_power", "max"), ("squash_model_scales", True), ("model_scale_log_std_init", -2.0),
+                          ("curriculum_data_fraction", 0.5)):
         used = jobs.Job(**{**fields, "train": {**schema_1.train, option: other}})
         assert used.config_hash != schema_1.config_hash, option
+
+
+def test_curriculum_options_hash_only_while_the_curriculum_is_on():
+    job = next(j for j in jobs.make_jobs(spec.load_experiment("users")) if j.method == "hybrid")
+    fields = {f: getattr(job, f) for f in job.__dataclass_fields__}
+    for fraction, same in ((1.0, True), (0.5, False)):
+        hashes = {jobs.Job(**{**fields, "train": {**job.train, "curriculum_data_fraction": fraction,
+                                                   "curriculum_budget_fraction": share}}).config_hash
+                  for share in (0.2, 0.5)}
+        assert (len(hashes) == 1) == same, fraction
 
 
 def test_power_options_do_not_hash_for_a_layout_without_powers():

@@ -76,7 +76,8 @@ def test_budget_and_envs_per_runner():
                                       "train.utility_advantage=true", "train.potential_shaping=10",
                                       "train.normalize_obs=true", "train.squash_actions=true",
                                       "train.squash_model_scales=true", "train.model_scale_log_std_init=-2",
-                                      "train.channel_head=per_user", "train.initial_power=max"])
+                                      "train.channel_head=per_user", "train.initial_power=max",
+                                      "train.curriculum_data_fraction=0.5"])
 def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
     train, _ = rllib_configs("--set", override)
     with pytest.raises(ConfigError, match="rllib backend"):

@@ -10,7 +10,7 @@ import torch
 
 from trainers.checkpoint import CheckpointError, load_checkpoint
 from trainers.config import TrainConfig
-from trainers.loop import load_learners, train
+from trainers.loop import curriculum_data_bits, load_learners, train
 from trainers.ppo import PPOLearner
 from uav_marl.config import EnvConfig
 from uav_marl.evaluation import run_episodes
@@ -275,3 +275,35 @@ def test_initial_power_max_starts_every_user_at_p_max(layout):
             expected_w = env_config.max_power_w
         np.testing.assert_allclose(decoded["power_w"], expected_w, atol=tolerance)
         np.testing.assert_allclose(decoded["move_m"], 0.0, atol=0.05 * env_config.max_speed_mps * env_config.slot_s)
+
+
+def test_curriculum_data_bits_grows_linearly_to_the_envs_data_over_its_share_of_the_budget():
+    config = TrainConfig(curriculum_data_fraction=0.4, curriculum_budget_fraction=0.5)
+    data_bits = 1e8
+    assert curriculum_data_bits(config, data_bits, 0.0) == pytest.approx(0.4e8)
+    assert curriculum_data_bits(config, data_bits, 0.25) == pytest.approx(0.7e8)
+    assert curriculum_data_bits(config, data_bits, 0.5) == pytest.approx(1e8)
+    assert curriculum_data_bits(config, data_bits, 0.9) == pytest.approx(1e8)
+    assert curriculum_data_bits(TrainConfig(), data_bits, 0.0) == data_bits  # the default is off
+
+
+def test_curriculum_trains_on_less_data_first_and_logs_it(tmp_path):
+    config = tiny(curriculum_data_fraction=0.25, curriculum_budget_fraction=0.5, steps=4 * 16 * 6)
+    result = train(config, EASY, out_dir=tmp_path)
+    with open(tmp_path / "metrics.csv") as fh:
+        logged = [float(r["charts/data_bits"]) for r in csv.DictReader(fh)]
+    # U before update k's rollout: spent k/6 of the budget, so 0.25 + 0.75 min(1, (k/6) / 0.5) of U
+    expected = [EASY.data_bits * (0.25 + 0.75 * min(1.0, k / 6 / 0.5)) for k in range(6)]
+    np.testing.assert_allclose(logged, expected, rtol=1e-12)
+    assert result.updates[-1]["charts/data_bits"] == EASY.data_bits
+    assert "charts/data_bits" not in train(tiny(), EASY).updates[-1]  # off: no column
+
+
+def test_resume_equals_uninterrupted_with_a_data_curriculum(tmp_path):
+    config = tiny(curriculum_data_fraction=0.3, curriculum_budget_fraction=0.6)
+    whole = train(config, EASY, out_dir=tmp_path / "whole")
+    train(config, EASY, out_dir=tmp_path / "part", stop_after_updates=2)
+    resumed = train(config, EASY, out_dir=tmp_path / "part", resume=True)
+    assert np.array_equal(whole.history["mission_time_s"], resumed.history["mission_time_s"])
+    assert np.array_equal(whole.history["return/channel_agent"], resumed.history["return/channel_agent"])
+    assert_same_learners(whole.learners, resumed.learners)

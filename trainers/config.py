@@ -52,6 +52,16 @@ class TrainConfig:
     num_envs: int = _spec(64, "B, copies of the system stepped together", low=1, high=4096)
     rollout_steps: int = _spec(32, "slots per copy collected between two updates", low=1, high=100000)
 
+    # Curriculum --------------------------------------------------------------------------------
+    curriculum_data_fraction: float = _spec(1.0, "U of the training episodes at the start, as a fraction of "
+                                            "the env's data_bits; it grows linearly to data_bits over the "
+                                            "first curriculum_budget_fraction of the budget, so that the first, "
+                                            "random missions finish and the time reward has a gradient (1 = "
+                                            "off; docs/training.md)", low=0, low_open=True, high=1)
+    curriculum_budget_fraction: float = _spec(0.2, "share of the budget (episodes or steps) after which the "
+                                              "curriculum's U is the env's data_bits", low=0, low_open=True,
+                                              high=1)
+
     # PPO ---------------------------------------------------------------------------------------
     gamma: float = _spec(0.99, "discount factor per slot", low=0, high=1)
     gae_lambda: float = _spec(0.95, "GAE lambda (0 = one-step TD, 1 = Monte Carlo)", low=0, high=1)

@@ -158,6 +158,14 @@ def potential_shaping(remaining_before: np.ndarray, remaining_after: np.ndarray,
     return gamma * np.where(done, 0.0, potential(remaining_after)) - potential(remaining_before)
 
 
+def curriculum_data_bits(cfg: TrainConfig, data_bits: float, spent: float) -> float:
+    """U of the training episodes after ``spent`` (0..1) of the budget: ``curriculum_data_fraction``
+    of ``data_bits`` at the start, growing linearly to ``data_bits`` at ``curriculum_budget_fraction``."""
+    progress = min(1.0, spent / cfg.curriculum_budget_fraction)
+    start = cfg.curriculum_data_fraction
+    return data_bits * (start + (1.0 - start) * progress)
+
+
 def make_policy(learners: Mapping[str, Learner], deterministic: bool = True, seed: int = 0) -> Policy:
     """A :data:`uav_marl.baselines.Policy` from trained learners: each agent acts on its own
     observation; stochastic actions come from one generator seeded with ``seed``."""
@@ -326,6 +334,9 @@ class TrainingRun:
     def rollout(self) -> list[EpisodeRow]:
         """``rollout_steps`` slots of every copy; returns the episodes that finished."""
         cfg, state, finished = self.cfg, self.state, []
+        if cfg.curriculum_data_fraction < 1.0:
+            # A function of the budget spent, which checkpoints hold: a resumed run sets the same U.
+            self.sim.set_data_bits(curriculum_data_bits(cfg, self.env_config.data_bits, self.budget_spent()))
         for _ in range(cfg.rollout_steps):
             actions = {a: self.learners[a].act(state.obs[a]) for a in self.agents}
             remaining_before = self.sim.remaining_bits
@@ -334,7 +345,7 @@ class TrainingRun:
             shaping = 0.0
             if cfg.potential_shaping > 0.0:
                 shaping = potential_shaping(remaining_before, info["remaining_bits"], info["done"],
-                                            self.env_config.data_bits, cfg.potential_shaping, cfg.gamma)
+                                            self.sim.config.data_bits, cfg.potential_shaping, cfg.gamma)
             for a in self.agents:
                 learner = self.learners[a]
                 if getattr(learner, "utility_dims", 0):
@@ -354,6 +365,8 @@ class TrainingRun:
         self.state.update += 1
         steps_per_s = self.cfg.batch_size / max(time.perf_counter() - started, 1e-9)
         row = update_row(self.state, finished, self.agents, self.wall_time_s(), steps_per_s, metrics)
+        if self.cfg.curriculum_data_fraction < 1.0:
+            row["charts/data_bits"] = self.sim.config.data_bits
         self.state.updates.append(row)
         self.logger.episodes([r.csv_row() for r in finished])
         self.logger.update(row)

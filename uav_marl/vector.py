@@ -196,6 +196,16 @@ class UAVSemComVector:
         """One copy's action space of ``agent`` (the same object every call)."""
         return self._act_spaces[agent]
 
+    def set_data_bits(self, data_bits: float) -> None:
+        """Change U, the data each user must upload, for the episodes from now on (a data-size
+        curriculum, trainers' ``curriculum_data_fraction``). Running episodes keep their remaining
+        bits, capped at the new U, so U_res / U stays in [0, 1]; their observations and utility
+        weights use the new U from the next step. ConfigError (naming ``data_bits``) outside its range."""
+        self.config = self.config.replace(data_bits=float(data_bits))
+        self._kernel_params = kernel.kernel_params(self.config, POWER_SOURCES[self.layout], self._cnr_scale,
+                                                   self._cnr_offset)
+        self.remaining_bits = np.minimum(self.remaining_bits, self.config.data_bits)
+
     # Episode control ---------------------------------------------------------------------------
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Reset every copy. ``seed`` int s seeds copy i with s + i; a sequence gives one seed per copy."""

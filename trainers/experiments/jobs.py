@@ -36,7 +36,10 @@ HASHED_UNDER_SCHEMA_1_NAME = {"placement_seed": "layout_seed"}
 #: TrainConfig options added since schema 1, left out of the hash while they hold the value that
 #: trains as schema 1 did: a new option must not orphan the stored jobs that do not use it.
 ADDED_SINCE_SCHEMA_1 = {"initial_power": "mid", "squash_model_scales": False,
-                        "model_scale_log_std_init": None}
+                        "model_scale_log_std_init": None, "curriculum_data_fraction": 1.0}
+#: TrainConfig options that act only while the data curriculum is on, left out of the hash when
+#: it is off (``curriculum_data_fraction`` 1): they cannot change the result then.
+CURRICULUM_OPTIONS = ("curriculum_budget_fraction",)
 #: TrainConfig options that act only on a layout's power entries, left out of the hash of a layout
 #: without any (EP): they cannot change its result, so EP's stored jobs hold for every value.
 POWER_OPTIONS = ("initial_power",)
@@ -74,9 +77,11 @@ class Job:
 
     def _hashed_train(self) -> dict[str, Any]:
         has_powers = bool(power_entries(self.train["layout"], self.env["num_users"]))
+        has_curriculum = self.train.get("curriculum_data_fraction", 1.0) < 1.0
         return {key: value for key, value in self.train.items()
                 if not (key in ADDED_SINCE_SCHEMA_1 and value == ADDED_SINCE_SCHEMA_1[key])
-                and (has_powers or key not in POWER_OPTIONS)}
+                and (has_powers or key not in POWER_OPTIONS)
+                and (has_curriculum or key not in CURRICULUM_OPTIONS)}
 
     @property
     def label(self) -> str:

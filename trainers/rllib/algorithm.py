@@ -24,16 +24,18 @@ def check_supported(train: TrainConfig) -> None:
                    "squash_actions": train.squash_actions, "squash_model_scales": train.squash_model_scales,
                    "model_scale_log_std_init": train.model_scale_log_std_init is not None,
                    "channel_head": train.channel_head != "mlp",
-                   "initial_power": train.initial_power != "mid"}
+                   "initial_power": train.initial_power != "mid",
+                   "curriculum_data_fraction": train.curriculum_data_fraction < 1.0}
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
         raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
                           "has no KL early stop, always standardises advantages, has one advantage per agent, "
-                          "learns from the env's rewards with its own networks and clipped Gaussians); use the "
+                          "learns from the env's rewards with its own networks and clipped Gaussians, on the "
+                          "env's data size throughout); use the "
                           "native trainer or clip_vloss false, target_kl null, norm_adv true, utility_advantage "
                           "false, potential_shaping 0, normalize_obs false, squash_actions false, "
                           "squash_model_scales false, model_scale_log_std_init null, channel_head mlp, "
-                          "initial_power mid")
+                          "initial_power mid, curriculum_data_fraction 1")
 
 
 def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runners: int = 0,
