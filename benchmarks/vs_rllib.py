@@ -1,8 +1,8 @@
 """Native trainer vs Ray RLlib PPO, side by side on the same env config, env steps and networks.
 
-    python benchmarks/vs_rllib.py                                   # hybrid, uav_marl/configs/easy.yaml, 102400 steps
+    python benchmarks/vs_rllib.py                                   # hybrid, configs/easy.yaml, 102400 steps
     python benchmarks/vs_rllib.py --layout triple --steps 61440 --json results.json
-    python benchmarks/vs_rllib.py --env-config uav_marl/configs/default.yaml --num-env-runners 2
+    python benchmarks/vs_rllib.py --env-config configs/default.yaml --num-env-runners 2
 
 Both trainers get one TrainConfig (the defaults with ``RLLIB_BASE_VALUES`` on top, the options RLlib
 can honour: MLP channel head, no utility advantage; or ``--set train.KEY=VALUE``; the report prints

@@ -1,4 +1,4 @@
-"""The README's defaults table and uav_marl/configs/default.yaml must match EnvConfig, the single
+"""The README's defaults table and configs/default.yaml must match EnvConfig, the single
 source; the README's Python snippets run as written."""
 
 from __future__ import annotations

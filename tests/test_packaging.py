@@ -22,6 +22,18 @@ def test_package_data_globs_cover_every_config_file():
     assert present == shipped, f"not in the wheel: {sorted(str(p.relative_to(CONFIG_DIR)) for p in present - shipped)}"
 
 
+def test_the_package_list_names_every_package_of_the_checkout():
+    """pyproject lists the packages by hand (configs/ is mapped to uav_marl.configs), so a new
+    subpackage that is not added there would be missing from the wheel."""
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    on_disk = {".".join(init.parent.relative_to(ROOT).parts) for top in ("uav_marl", "trainers")
+               for init in (ROOT / top).rglob("__init__.py")}
+    mapped = {name for name, folder in setuptools["package-dir"].items()
+              if (ROOT / folder / "__init__.py").is_file()}
+    assert set(setuptools["packages"]) == on_disk | mapped
+    assert CONFIG_DIR == (ROOT / setuptools["package-dir"]["uav_marl.configs"]).resolve()
+
+
 def test_experiment_specs_find_their_packaged_train_configs():
     """A missing train_config file silently means the TrainConfig defaults, so check each exists."""
     from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, layout_of, load_experiment

@@ -1,4 +1,4 @@
-"""TrainConfig: schema, YAML files under uav_marl/configs/train, budgets, unknown keys."""
+"""TrainConfig: schema, YAML files under configs/train, budgets, unknown keys."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ TRAIN_DIR = CONFIG_DIR / "train"
 
 
 def test_every_field_has_its_own_doc_beside_it_in_the_yaml():
-    """Users read the field docs as the comments of uav_marl/configs/train/*.yaml: each field needs a
+    """Users read the field docs as the comments of configs/train/*.yaml: each field needs a
     description of its own (not empty, not one shared by another field) on its line there."""
     docs = {f.name: f.metadata.get("doc", "") for f in dataclasses.fields(TrainConfig)}
     assert not [name for name, doc in docs.items() if not doc.strip()], "fields without a doc"

@@ -15,7 +15,7 @@ from trainers.ppo import PPOLearner
 from uav_marl.config import EnvConfig
 from uav_marl.evaluation import run_episodes
 
-EASY = EnvConfig(ref_gain_db=-30.0)  # uav_marl/configs/easy.yaml: missions take a few slots
+EASY = EnvConfig(ref_gain_db=-30.0)  # configs/easy.yaml: missions take a few slots
 
 
 def tiny(**changes) -> TrainConfig:

@@ -56,7 +56,7 @@ def train_parser() -> argparse.ArgumentParser:
         prog="uav-marl train",
         description="Train one PPO learner per agent in a shared rollout loop (Sec. IV of the paper), natively "
                     "or with Ray RLlib (--backend rllib). Hyperparameters: TrainConfig "
-                    "(uav_marl/configs/train/*.yaml); the system: EnvConfig.")
+                    "(configs/train/*.yaml); the system: EnvConfig.")
     p.add_argument("--backend", choices=BACKENDS, default="native",
                    help="'native': the rollout loop of trainers/loop.py; 'rllib': RLlib's PPO (the rllib extra)")
     p.add_argument("--agents", type=int, choices=(2, 3), default=None,
@@ -67,7 +67,7 @@ def train_parser() -> argparse.ArgumentParser:
                    help="the layout directly (instead of --agents/--power)")
     p.add_argument("--config", help="train YAML: TrainConfig keys and an optional 'env' mapping or file (a file of "
                                     "EnvConfig fields only is read as the env part)")
-    p.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. uav_marl/configs/easy.yaml)")
+    p.add_argument("--env-config", help="YAML file of EnvConfig fields (e.g. configs/easy.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one EnvConfig field, or a TrainConfig field as train.KEY=VALUE (repeatable)")
     p.add_argument("--seed", type=int, default=None,

@@ -1,5 +1,5 @@
 """Training hyperparameters: the :class:`TrainConfig` schema lives here, the values in YAML
-(``uav_marl/configs/train/{hybrid,triple,ep}.yaml``).
+(``configs/train/{hybrid,triple,ep}.yaml``).
 
 The schema machinery is :mod:`uav_marl.config`'s (``spec`` fields with a doc and an allowed range,
 unknown keys are errors). A train YAML file holds TrainConfig keys and, optionally, an ``env``
@@ -32,7 +32,7 @@ class TrainConfig:
     """Hyperparameters of the shared rollout loop and of every agent's PPO learner.
 
     The defaults are the tuned values for ``uav-marl train --agents 2`` at the default EnvConfig
-    (they are repeated, with comments, in ``uav_marl/configs/train/hybrid.yaml``). Triple PPO and Equal Power
+    (they are repeated, with comments, in ``configs/train/hybrid.yaml``). Triple PPO and Equal Power
     use the same values, changing only ``layout``. "Env step" means one slot of one copy: an update
     consumes ``num_envs * rollout_steps`` env steps per agent.
     """
@@ -231,7 +231,7 @@ def build_configs(train_values: dict | None = None, env_values: dict | None = No
 
 def to_yaml(config: TrainConfig, header: str = "") -> str:
     """A commented YAML listing of every field (``key: value  # doc; allowed range``): how the files
-    in uav_marl/configs/train/ are written, so their comments always match the schema."""
+    in configs/train/ are written, so their comments always match the schema."""
     import yaml
 
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]

@@ -1,4 +1,4 @@
-"""Typed, validated configuration: schema in code, values in YAML (``uav_marl/configs/``).
+"""Typed, validated configuration: schema in code, values in YAML (``configs/``).
 
 Every field of :class:`EnvConfig` carries its unit in its name, a docstring-like ``doc`` and the
 allowed range in its dataclass metadata. :func:`validate` checks a dataclass instance against that

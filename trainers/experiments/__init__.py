@@ -2,7 +2,7 @@
 
 An experiment is a grid of jobs, one per (method, setting, seed). Its schema is
 :class:`ExperimentSpec` (here, validated like every config of the project); its values live in
-``uav_marl/configs/experiments/NAME.yaml`` (shipped with the package), which may also hold ``env``
+``configs/experiments/NAME.yaml`` (shipped with the package), which may also hold ``env``
 (EnvConfig overrides), ``train`` (TrainConfig overrides for the learners) and a ``quick`` profile
 (the same keys, tiny budgets).
 

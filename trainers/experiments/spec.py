@@ -1,5 +1,5 @@
 """What an experiment is: :class:`ExperimentSpec` (validated like every config of the project), its
-values from ``uav_marl/configs/experiments/NAME.yaml`` with the quick profile and overrides, and the
+values from ``configs/experiments/NAME.yaml`` with the quick profile and overrides, and the
 learners' TrainConfig values it implies."""
 
 from __future__ import annotations
@@ -64,10 +64,10 @@ class ExperimentSpec:
                                           "(values not in sweep_values are skipped, so an override of "
                                           "sweep_values keeps the spec valid); [] for all", length=None)
     eval_episodes: int = spec(100, "evaluation episodes per job", low=1)
-    env_config: str = spec("default.yaml", "EnvConfig YAML (relative to the packaged uav_marl/configs/, or "
+    env_config: str = spec("default.yaml", "EnvConfig YAML (relative to the packaged configs/, or "
                            "absolute) that the env overrides apply to; '' for the defaults")
     train_config: str = spec("train/{method}.yaml", "TrainConfig YAML of each learner (relative to "
-                             "uav_marl/configs/, or absolute; '{method}' replaced by the method; its env entry is "
+                             "configs/, or absolute; '{method}' replaced by the method; its env entry is "
                              "ignored: the experiment's env rules); a missing file or '' means the "
                              "TrainConfig defaults")
     zoom_x: tuple[float, ...] = spec((), "sweeps: [low, high] x range of a zoomed-in inset (as in the "

@@ -1,4 +1,4 @@
-# Variant of uav_marl/configs/experiments/datasize.yaml for the ablation in docs/training.md (seeds, settings, methods
+# Variant of configs/experiments/datasize.yaml for the ablation in docs/training.md (seeds, settings, methods
 # and the train: entry changed). Run: uav-marl experiment datasize --config benchmarks/variants/initial_power_max/datasize.yaml --out DIR --jobs 2
 env:
   num_users: 8

@@ -1,4 +1,4 @@
-# Variant of uav_marl/configs/experiments/users.yaml for the ablation in docs/training.md (seeds, settings, methods
+# Variant of configs/experiments/users.yaml for the ablation in docs/training.md (seeds, settings, methods
 # and the train: entry changed). Run: uav-marl experiment users --config benchmarks/variants/initial_power_max_long/users.yaml --out DIR --jobs 2
 env:
   data_bits: 100000000.0

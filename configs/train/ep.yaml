@@ -1,7 +1,7 @@
-# Triple PPO benchmark: Hybrid Action plus a separate power_agent; same hyperparameters.
-# `uav-marl train --agents 3` (or --config uav_marl/configs/train/triple.yaml). Every key is a TrainConfig
-# field; unknown keys are errors.
-layout: triple  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple' (differs from the TrainConfig default)
+# Equal Power benchmark: channel_agent + continuous_agent (eta, move), every user at P_max;
+# same hyperparameters. `uav-marl train --power equal` (or --config configs/train/ep.yaml).
+# Every key is a TrainConfig field; unknown keys are errors.
+layout: ep  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple' (differs from the TrainConfig default)
 seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, inf)
 episodes: 30000  # budget in finished episodes (the paper trains 5000); training stops after the update in which it is reached; null to budget by steps; allowed [1, inf)
 steps: null  # budget in env steps (slots summed over copies), rounded up to whole updates; used when episodes is null; allowed [1, inf)
