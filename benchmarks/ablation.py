@@ -6,7 +6,8 @@
 
 Each (variant, setting, seed) trains once (``benchmarks/learning.py``'s ``run_seed``) and is
 evaluated on episodes 0..99 beside the planner and greedy on the same episodes. Settings: ``n5`` and
-``n8`` (mission time, lambda = 0.5), ``lam0.2`` and ``lam0.8`` (eta error at N = 5). Results are
+``n8`` (mission time, lambda = 0.5), ``n8_150mb`` (N = 8 with 150 Mb per user, Fig. 5b's hardest
+point of the paper), ``lam0.2`` and ``lam0.8`` (eta error at N = 5). Results are
 appended to ``--out`` as they finish, so an interrupted run keeps what it has and resumes.
 """
 
@@ -41,12 +42,14 @@ VARIANTS: dict[str, dict] = {
     "update_epochs_2": {"update_epochs": 2},
     "squash_model_scales": {"squash_model_scales": True},
     "model_scale_log_std_init_null": {"model_scale_log_std_init": None},
+    "curriculum_off": {"curriculum_data_fraction": 1.0},
 }
 SETTINGS: dict[str, dict] = {
     "n5": {"num_users": 5},
     "n8": {"num_users": 8},
     "lam0.2": {"num_users": 5, "quality_weight": 0.2},
     "lam0.8": {"num_users": 5, "quality_weight": 0.8},
+    "n8_150mb": {"num_users": 8, "data_bits": 150e6},
 }
 EVAL_EPISODES = 100
 

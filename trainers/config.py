@@ -53,11 +53,12 @@ class TrainConfig:
     rollout_steps: int = _spec(32, "slots per copy collected between two updates", low=1, high=100000)
 
     # Curriculum --------------------------------------------------------------------------------
-    curriculum_data_fraction: float = _spec(1.0, "U of the training episodes at the start, as a fraction of "
+    curriculum_data_fraction: float = _spec(0.5, "U of the training episodes at the start, as a fraction of "
                                             "the env's data_bits; it grows linearly to data_bits over the "
                                             "first curriculum_budget_fraction of the budget, so that the first, "
                                             "random missions finish and the time reward has a gradient (1 = "
-                                            "off; docs/training.md)", low=0, low_open=True, high=1)
+                                            "off, the earlier behaviour; docs/training.md)", low=0,
+                                            low_open=True, high=1)
     curriculum_budget_fraction: float = _spec(0.2, "share of the budget (episodes or steps) after which the "
                                               "curriculum's U is the env's data_bits", low=0, low_open=True,
                                               high=1)
@@ -152,7 +153,7 @@ class TrainConfig:
 # instead of the native defaults; choosing the native ones explicitly there is refused
 # (trainers.rllib.algorithm.check_supported).
 RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False, "initial_power": "mid",
-                                     "model_scale_log_std_init": None}
+                                     "model_scale_log_std_init": None, "curriculum_data_fraction": 1.0}
 
 
 def field_docs() -> list[tuple[str, Any, str, str]]:

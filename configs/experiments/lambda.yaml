@@ -20,6 +20,7 @@ env:
 train:
   num_envs: 32
   rollout_steps: 64
+  curriculum_data_fraction: 1.0  # as in results/: trained on the full data size throughout (the data curriculum, the default since, needs a rerun)
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots

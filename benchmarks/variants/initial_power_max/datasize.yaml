@@ -40,6 +40,7 @@ sweep_values:
 title: Mission time vs data size per user (N = 8, lambda = 0.5)
 train:
   model_scale_log_std_init: null  # as when it was measured (the default then)
+  curriculum_data_fraction: 1.0  # as when it was measured (the default then)
   initial_power: max
   num_envs: 32
   rollout_steps: 64

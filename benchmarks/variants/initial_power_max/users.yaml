@@ -43,6 +43,7 @@ sweep_values:
 title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
 train:
   model_scale_log_std_init: null  # as when it was measured (the default then)
+  curriculum_data_fraction: 1.0  # as when it was measured (the default then)
   initial_power: max
   num_envs: 32
   rollout_steps: 64
