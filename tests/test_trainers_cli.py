@@ -63,7 +63,9 @@ def test_two_update_smoke_training(tmp_path, flags, agents):
 
 
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
-    common = [*TINY, "--set", "train.anneal_lr=false", "--set", "train.checkpoint_every=1", "--seed", "5"]
+    # The LR schedule and the data curriculum follow the budget spent, which --steps changes here.
+    common = [*TINY, "--set", "train.anneal_lr=false", "--set", "train.curriculum_data_fraction=1",
+              "--set", "train.checkpoint_every=1", "--seed", "5"]
     killed = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "train", *common, "--steps", "10000000",
                              "--out", str(killed)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

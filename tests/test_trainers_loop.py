@@ -193,7 +193,8 @@ def test_potential_shaping_adds_a_telescoping_sum_over_each_episode(env):
     start, Phi = 0 at the end), whether the episode completes or hits T_max; logs keep env rewards."""
     coef = 7.0
     plain, shaped = (RewardRecorder(env.num_users, env.num_channels) for _ in range(2))
-    results = [train(tiny(gamma=1.0, potential_shaping=k), env,
+    # curriculum off: a U that changes within an episode would break the telescoping
+    results = [train(tiny(gamma=1.0, potential_shaping=k, curriculum_data_fraction=1.0), env,
                      learners={"channel_agent": learner, "continuous_agent": Hovering(2 * env.num_users + 2)})
                for k, learner in ((0.0, plain), (coef, shaped))]
     np.testing.assert_array_equal(results[0].history["return/channel_agent"],
@@ -284,7 +285,7 @@ def test_curriculum_data_bits_grows_linearly_to_the_envs_data_over_its_share_of_
     assert curriculum_data_bits(config, data_bits, 0.25) == pytest.approx(0.7e8)
     assert curriculum_data_bits(config, data_bits, 0.5) == pytest.approx(1e8)
     assert curriculum_data_bits(config, data_bits, 0.9) == pytest.approx(1e8)
-    assert curriculum_data_bits(TrainConfig(), data_bits, 0.0) == data_bits  # the default is off
+    assert curriculum_data_bits(TrainConfig(curriculum_data_fraction=1.0), data_bits, 0.0) == data_bits  # off
 
 
 def test_curriculum_trains_on_less_data_first_and_logs_it(tmp_path):
@@ -296,7 +297,7 @@ def test_curriculum_trains_on_less_data_first_and_logs_it(tmp_path):
     expected = [EASY.data_bits * (0.25 + 0.75 * min(1.0, k / 6 / 0.5)) for k in range(6)]
     np.testing.assert_allclose(logged, expected, rtol=1e-12)
     assert result.updates[-1]["charts/data_bits"] == EASY.data_bits
-    assert "charts/data_bits" not in train(tiny(), EASY).updates[-1]  # off: no column
+    assert "charts/data_bits" not in train(tiny(curriculum_data_fraction=1.0), EASY).updates[-1]  # off: no column
 
 
 def test_resume_equals_uninterrupted_with_a_data_curriculum(tmp_path):

@@ -60,8 +60,9 @@ class TrainConfig:
                                             "off, the earlier behaviour; docs/training.md)", low=0,
                                             low_open=True, high=1)
     curriculum_budget_fraction: float = _spec(0.2, "share of the budget (episodes or steps) after which the "
-                                              "curriculum's U is the env's data_bits", low=0, low_open=True,
-                                              high=1)
+                                              "curriculum's U is the env's data_bits (relative to the budget, "
+                                              "as anneal_lr: a budget extended on resume stretches it)", low=0,
+                                              low_open=True, high=1)
 
     # PPO ---------------------------------------------------------------------------------------
     gamma: float = _spec(0.99, "discount factor per slot", low=0, high=1)

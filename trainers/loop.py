@@ -161,7 +161,9 @@ def potential_shaping(remaining_before: np.ndarray, remaining_after: np.ndarray,
 def curriculum_data_bits(cfg: TrainConfig, data_bits: float, spent: float) -> float:
     """U of the training episodes after ``spent`` (0..1) of the budget: ``curriculum_data_fraction``
     of ``data_bits`` at the start, growing linearly to ``data_bits`` at ``curriculum_budget_fraction``."""
-    progress = min(1.0, spent / cfg.curriculum_budget_fraction)
+    progress = spent / cfg.curriculum_budget_fraction
+    if progress >= 1.0:  # exactly the env's U from here on, whatever the rounding below
+        return data_bits
     start = cfg.curriculum_data_fraction
     return data_bits * (start + (1.0 - start) * progress)
 

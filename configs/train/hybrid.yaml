@@ -9,7 +9,7 @@ steps: null  # budget in env steps (slots summed over copies), rounded up to who
 num_envs: 64  # B, copies of the system stepped together; allowed [1, 4096]
 rollout_steps: 32  # slots per copy collected between two updates; allowed [1, 100000]
 curriculum_data_fraction: 0.5  # U of the training episodes at the start, as a fraction of the env's data_bits; it grows linearly to data_bits over the first curriculum_budget_fraction of the budget, so that the first, random missions finish and the time reward has a gradient (1 = off, the earlier behaviour; docs/training.md); allowed (0, 1]
-curriculum_budget_fraction: 0.2  # share of the budget (episodes or steps) after which the curriculum's U is the env's data_bits; allowed (0, 1]
+curriculum_budget_fraction: 0.2  # share of the budget (episodes or steps) after which the curriculum's U is the env's data_bits (relative to the budget, as anneal_lr: a budget extended on resume stretches it); allowed (0, 1]
 gamma: 0.99  # discount factor per slot; allowed [0, 1]
 gae_lambda: 0.95  # GAE lambda (0 = one-step TD, 1 = Monte Carlo); allowed [0, 1]
 learning_rate: 0.0003  # Adam step size of actor and critic; allowed (0, 1]
