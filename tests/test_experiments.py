@@ -214,6 +214,25 @@ def test_training_curves_time_to_planner(tmp_path: Path) -> None:
     assert by_metric[("global_step_to_planner_25pct", "")]["mean"] == pytest.approx(60.0)
 
 
+def test_time_to_planner_counts_only_episodes_after_the_data_curriculum(tmp_path: Path) -> None:
+    """Bins of the curriculum's ramp carry less data: a fast mission there is not near the planner."""
+    from trainers.experiments import summary
+
+    experiment = spec.load_experiment("training", methods=["hybrid", "planner"], seeds=1, curve_bin_episodes=2,
+                                      train_episodes=10, train={"curriculum_data_fraction": 0.5,
+                                                                "curriculum_budget_fraction": 0.4})
+    assert summary.full_data_episode(experiment, "hybrid") == pytest.approx(4.0)
+    grouped = {("planner", None): [{"seed": "0", "mission_time_s": "20"}]}
+    times = [15, 15, 18, 18, 30, 30, 21, 21, 40, 40]  # bins 15, 18 (ramp), 30, 21, 40
+    rows = [{"episode": i, "global_step": 10 * (i + 1), "mission_time_s": t, "wall_time_s": 0.5 * (i + 1)}
+            for i, t in enumerate(times)]
+    store.write_history(tmp_path / "h0.csv", rows)
+    grouped[("hybrid", None)] = [{"seed": "0", "history": "h0.csv"}]
+    by_metric = {(r["metric"], r["x"]): r for r in summary._curve_rows(experiment, grouped, tmp_path)
+                 if r["method"] == "hybrid"}
+    assert by_metric[("global_step_to_planner_5pct", "")]["mean"] == pytest.approx(80.0)  # the 4th bin, not the 1st
+
+
 @pytest.mark.parametrize("name", ["users", "datasize", "lambda", "training"])
 def test_committed_results_are_matched_by_the_packaged_specs(name):
     """Every row of results/NAME/runs.csv is a job of the packaged spec: a code change that alters

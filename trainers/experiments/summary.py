@@ -9,9 +9,11 @@ from typing import Any
 
 import numpy as np
 
+from trainers.config import TrainConfig
 from trainers.experiments.jobs import make_jobs
 from trainers.experiments.spec import Experiment
 from trainers.experiments.store import fmt_x, history_columns, read_runs, to_float
+from uav_marl.config import from_mapping
 from uav_marl.stats import sample_stats
 
 METRICS = ("mission_time_s", "success_rate", "eta", "quality", "energy_j")
@@ -80,13 +82,23 @@ PLANNER_GAPS_PCT = (5, 10, 25)
 CURVE_COLUMNS = ("mission_time_s", "global_step", "wall_time_s")
 
 
+def full_data_episode(experiment: Experiment, method: str) -> float:
+    """The training episode from which ``method`` trains on the env's data size: 0, or the end of
+    the data curriculum's ramp (its earlier episodes carry less data, so their mission times cannot
+    say how close a learner is to the planner)."""
+    cfg = from_mapping(TrainConfig, experiment.train_values(method))
+    if cfg.curriculum_data_fraction >= 1.0:
+        return 0.0
+    return cfg.curriculum_budget_fraction * experiment.train_episodes(method)
+
+
 def _curve_rows(experiment: Experiment, grouped: dict, out_dir: Path) -> list[dict[str, Any]]:
     """Training curves: per bin of episodes (x = its last episode) the mean and CI over seeds of the
     mission time, the env steps and the training wall-clock seconds at the bin's end; and per
     learner and gap p of PLANNER_GAPS_PCT the env steps and wall seconds at which a seed's curve
     first comes within p% of the planner (x empty, metrics 'global_step_to_planner_{p}pct' and
     'wall_time_s_to_planner_{p}pct'; seeds that never do are left out, the fraction that does is
-    'reached_planner_{p}pct')."""
+    'reached_planner_{p}pct'). Only bins at the env's data size count (:func:`full_data_episode`)."""
     width = experiment.spec.curve_bin_episodes
     planner = [to_float(r["mission_time_s"]) for r in grouped.get(("planner", None), [])]
     out = []
@@ -106,9 +118,10 @@ def _curve_rows(experiment: Experiment, grouped: dict, out_dir: Path) -> list[di
             for column in CURVE_COLUMNS:
                 out.append(_summary_row(experiment.spec.name, method, episode, f"train_{column}",
                                         sample_stats(binned[column][:, b])))
+        first_bin = int(np.ceil(full_data_episode(experiment, method) / width))
         for gap in PLANNER_GAPS_PCT if planner else ():
             target = (1 + gap / 100) * float(np.mean(planner))
-            reached = [np.flatnonzero(curve <= target) for curve in binned["mission_time_s"]]
+            reached = [first_bin + np.flatnonzero(curve[first_bin:] <= target) for curve in binned["mission_time_s"]]
             firsts = [(seed, hits[0]) for seed, hits in enumerate(reached) if hits.size]
             out.append(_summary_row(experiment.spec.name, method, None, f"reached_planner_{gap}pct",
                                     sample_stats([float(hits.size > 0) for hits in reached])))
