@@ -145,6 +145,11 @@ class TrainConfig:
     def minibatch_size(self) -> int:
         return self.batch_size // self.num_minibatches
 
+    @property
+    def has_data_curriculum(self) -> bool:
+        """Whether the training episodes start with less data than the env's (curriculum_data_fraction < 1)."""
+        return self.curriculum_data_fraction < 1.0
+
     def replace(self, **changes: Any) -> TrainConfig:
         """A validated copy with some fields changed; unknown names raise ConfigError."""
         return from_mapping(TrainConfig, as_dict(self), **changes)

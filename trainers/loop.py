@@ -336,9 +336,11 @@ class TrainingRun:
     def rollout(self) -> list[EpisodeRow]:
         """``rollout_steps`` slots of every copy; returns the episodes that finished."""
         cfg, state, finished = self.cfg, self.state, []
-        if cfg.curriculum_data_fraction < 1.0:
+        if cfg.has_data_curriculum:
             # A function of the budget spent, which checkpoints hold: a resumed run sets the same U.
-            self.sim.set_data_bits(curriculum_data_bits(cfg, self.env_config.data_bits, self.budget_spent()))
+            data_bits = curriculum_data_bits(cfg, self.env_config.data_bits, self.budget_spent())
+            if data_bits != self.sim.config.data_bits:  # constant once the ramp is over
+                self.sim.set_data_bits(data_bits)
         for _ in range(cfg.rollout_steps):
             actions = {a: self.learners[a].act(state.obs[a]) for a in self.agents}
             remaining_before = self.sim.remaining_bits
@@ -367,7 +369,7 @@ class TrainingRun:
         self.state.update += 1
         steps_per_s = self.cfg.batch_size / max(time.perf_counter() - started, 1e-9)
         row = update_row(self.state, finished, self.agents, self.wall_time_s(), steps_per_s, metrics)
-        if self.cfg.curriculum_data_fraction < 1.0:
+        if self.cfg.has_data_curriculum:
             row["charts/data_bits"] = self.sim.config.data_bits
         self.state.updates.append(row)
         self.logger.episodes([r.csv_row() for r in finished])

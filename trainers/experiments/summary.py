@@ -87,7 +87,7 @@ def full_data_episode(experiment: Experiment, method: str) -> float:
     the data curriculum's ramp (its earlier episodes carry less data, so their mission times cannot
     say how close a learner is to the planner)."""
     cfg = from_mapping(TrainConfig, experiment.train_values(method))
-    if cfg.curriculum_data_fraction >= 1.0:
+    if not cfg.has_data_curriculum:
         return 0.0
     return cfg.curriculum_budget_fraction * experiment.train_episodes(method)
 

@@ -25,7 +25,7 @@ def check_supported(train: TrainConfig) -> None:
                    "model_scale_log_std_init": train.model_scale_log_std_init is not None,
                    "channel_head": train.channel_head != "mlp",
                    "initial_power": train.initial_power != "mid",
-                   "curriculum_data_fraction": train.curriculum_data_fraction < 1.0}
+                   "curriculum_data_fraction": train.has_data_curriculum}
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
         raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
