@@ -342,6 +342,25 @@ def test_per_user_channel_head_scores_each_pair_with_one_shared_scorer():
     assert torch.equal(actor.pair_features(obs)[rows], actor.pair_features(obs[rows]))
 
 
+def test_per_user_channel_head_splits_its_first_product_without_changing_the_function():
+    # The scorer's first layer is one Linear over [features, pair]; the head computes the features'
+    # part once per observation. Check logits and gradients against the plain concatenation.
+    n, m = 4, 3
+    actor = Actor(n + n * m + 2, spaces.MultiDiscrete([m + 1] * n), TrainConfig(hidden_sizes=(16,)), (n, m))
+    obs = torch.rand(6, n + n * m + 2, dtype=torch.float64)
+    actor = actor.double()
+    features = actor.body(obs)
+    pairs = actor.pair_features(obs)
+    context = features[:, None, None, :].expand(6, n, m + 1, features.shape[-1])
+    plain = actor.head(actor.pair_body(torch.cat([context, pairs], -1))).squeeze(-1)
+    split = actor._pair_logits(pairs, features)
+    torch.testing.assert_close(split, plain, rtol=1e-12, atol=1e-12)
+    weights = torch.rand(6, n, m + 1, dtype=torch.float64)
+    grad_plain = torch.autograd.grad((plain * weights).sum(), actor.pair_body[0].weight, retain_graph=True)[0]
+    grad_split = torch.autograd.grad((split * weights).sum(), actor.pair_body[0].weight)[0]
+    torch.testing.assert_close(grad_split, grad_plain, rtol=1e-12, atol=1e-12)
+
+
 def test_per_user_channel_head_refuses_other_action_spaces():
     with pytest.raises(ValueError, match="per_user"):
         Actor(10, spaces.Discrete(27), TrainConfig(), (3, 2))

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from torch import nn
+from torch.nn import functional as F
 
 from trainers.config import TrainConfig
 
@@ -281,9 +282,16 @@ class Actor(nn.Module):
                             torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
 
     def _pair_logits(self, pairs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair."""
-        context = features.unsqueeze(-2).unsqueeze(-2).expand(*pairs.shape[:-1], features.shape[-1])
-        return self.head(self.pair_body(torch.cat([context, pairs], -1))).squeeze(-1)
+        """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair.
+
+        The scorer's first layer acts on the concatenation [features, pair]; its product is split
+        into the features' part, computed once per observation, and the pair's part, so the
+        (N (M + 1))-fold product runs over PAIR_FEATURES inputs instead of width + PAIR_FEATURES.
+        It is the same function as ``pair_body(cat([features, pair]))`` (rounded differently)."""
+        linear, activation = self.pair_body
+        w_context, w_pair = linear.weight.split([features.shape[-1], PAIR_FEATURES], dim=1)
+        context = F.linear(features, w_context, linear.bias).unsqueeze(-2).unsqueeze(-2)
+        return self.head(activation(context + F.linear(pairs, w_pair))).squeeze(-1)
 
 
 class Critic(nn.Module):
