@@ -67,7 +67,8 @@ class TrainConfig:
     # PPO ---------------------------------------------------------------------------------------
     gamma: float = _spec(0.99, "discount factor per slot", low=0, high=1)
     gae_lambda: float = _spec(0.95, "GAE lambda (0 = one-step TD, 1 = Monte Carlo)", low=0, high=1)
-    learning_rate: float = _spec(3e-4, "Adam step size of actor and critic", low=0, low_open=True, high=1)
+    learning_rate: float = _spec(6e-4, "Adam step size of actor and critic (6e-4: docs/training.md)", low=0,
+                                 low_open=True, high=1)
     anneal_lr: bool = _spec(True, "decay the learning rate linearly to 0 over the budget")
     adam_eps: float = _spec(1e-5, "Adam epsilon", low=0, low_open=True)
     update_epochs: int = _spec(4, "passes over each rollout per update", low=1, high=1000)

@@ -11,7 +11,7 @@ curriculum_data_fraction: 0.5  # U of the training episodes at the start, as a f
 curriculum_budget_fraction: 0.2  # share of the budget (episodes or steps) after which the curriculum's U is the env's data_bits (relative to the budget, as anneal_lr: a budget extended on resume stretches it); allowed (0, 1]
 gamma: 0.99  # discount factor per slot; allowed [0, 1]
 gae_lambda: 0.95  # GAE lambda (0 = one-step TD, 1 = Monte Carlo); allowed [0, 1]
-learning_rate: 0.0003  # Adam step size of actor and critic; allowed (0, 1]
+learning_rate: 0.0006  # Adam step size of actor and critic (6e-4: docs/training.md); allowed (0, 1]
 anneal_lr: true  # decay the learning rate linearly to 0 over the budget; allowed any value
 adam_eps: 1.0e-05  # Adam epsilon; allowed (0, inf)
 update_epochs: 4  # passes over each rollout per update; allowed [1, 1000]

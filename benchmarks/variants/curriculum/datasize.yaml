@@ -1,6 +1,7 @@
 # Variant of configs/experiments/datasize.yaml for the curriculum ablation in docs/training.md: the
-# TrainConfig defaults (the data curriculum on, the eta entries' narrower noise), only Hybrid, EP and
-# Triple, at the paper's budget. Run: uav-marl experiment datasize --config benchmarks/variants/curriculum/datasize.yaml --out DIR --jobs 2
+# TrainConfig defaults of the time (the data curriculum on, the eta entries' narrower noise,
+# learning_rate 3e-4), only Hybrid, EP and Triple, at the paper's budget.
+# Run: uav-marl experiment datasize --config benchmarks/variants/curriculum/datasize.yaml --out DIR --jobs 2
 env:
   num_users: 8
   quality_weight: 0.5
@@ -41,6 +42,7 @@ sweep_values:
 - 150
 title: Mission time vs data size per user (N = 8, lambda = 0.5)
 train:
+  learning_rate: 0.0003  # as when it was measured (the default then)
   num_envs: 32
   rollout_steps: 64
 train_episodes: 5000

@@ -1,6 +1,7 @@
 # Variant of configs/experiments/users.yaml for the curriculum ablation in docs/training.md: the
-# TrainConfig defaults (the data curriculum on, the eta entries' narrower noise), only Hybrid, EP and
-# Triple, at the paper's budget. Run: uav-marl experiment users --config benchmarks/variants/curriculum/users.yaml --out DIR --jobs 2
+# TrainConfig defaults of the time (the data curriculum on, the eta entries' narrower noise,
+# learning_rate 3e-4), only Hybrid, EP and Triple, at the paper's budget.
+# Run: uav-marl experiment users --config benchmarks/variants/curriculum/users.yaml --out DIR --jobs 2
 env:
   data_bits: 100000000.0
   quality_weight: 0.5
@@ -44,6 +45,7 @@ sweep_values:
 - 8
 title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
 train:
+  learning_rate: 0.0003  # as when it was measured (the default then)
   num_envs: 32
   rollout_steps: 64
 train_episodes: 5000

@@ -39,6 +39,7 @@ sweep_values:
 - 150
 title: Mission time vs data size per user (N = 8, lambda = 0.5)
 train:
+  learning_rate: 0.0003  # as when it was measured (the default then)
   model_scale_log_std_init: null  # as when it was measured (the default then)
   curriculum_data_fraction: 1.0  # as when it was measured (the default then)
   initial_power: max

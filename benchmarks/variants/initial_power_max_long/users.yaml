@@ -46,6 +46,7 @@ sweep_values:
 - 8
 title: Mission time vs number of users (100 Mb per user, lambda = 0.5)
 train:
+  learning_rate: 0.0003  # as when it was measured (the default then)
   model_scale_log_std_init: null  # as when it was measured (the default then)
   curriculum_data_fraction: 1.0  # as when it was measured (the default then)
   initial_power: max
