@@ -78,8 +78,9 @@ def test_local_search_is_within_a_small_gap_of_enumeration(k, m):
         gaps.append(1.0 - score[1] / score[0])
     gaps = np.array(gaps)
     assert gaps.min() >= -1e-12  # enumeration is the optimum
-    assert gaps.mean() < 0.005 and gaps.max() < 0.15
-    assert np.mean(gaps < 1e-9) >= 0.8  # measured 0.87-1.0 over these cases
+    # measured over these cases: mean gap 0.10-0.25%, worst slot 2.6-6.4%, exact in 85-95% of slots
+    assert gaps.mean() < 0.005 and gaps.max() < 0.08
+    assert np.mean(gaps < 1e-9) >= 0.8
 
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
@@ -174,16 +175,20 @@ def test_no_policy_beats_the_bound_on_any_episode_or_in_expectation(cfg):
         assert upper >= expected, name  # in expectation: no policy's mean lies significantly below
 
 
-def test_a_briefly_trained_learner_does_not_beat_the_bound():
+@pytest.mark.parametrize("cfg", [EnvConfig(num_users=4, ref_gain_db=-34.0), *BOUND_CASES[1:4]],
+                         ids=lambda c: f"N{c.num_users}M{c.num_channels}")
+def test_a_briefly_trained_learner_does_not_beat_the_bound(cfg):
     pytest.importorskip("torch")
     from trainers.config import TrainConfig
     from trainers.loop import train
 
-    cfg = EnvConfig(num_users=4, ref_gain_db=-34.0)
     result = train(TrainConfig(num_envs=8, rollout_steps=32, steps=8 * 32 * 6, episodes=None, hidden_sizes=(32,)),
                    cfg)
-    times = run_episodes(result.policy(deterministic=False), cfg, "hybrid", 16, seed=0)["mission_time_s"]
-    assert np.all(times >= episode_lower_bounds_for(cfg, 16, seed=0))
+    episodes = 16
+    times = run_episodes(result.policy(deterministic=False), cfg, "hybrid", episodes, seed=0)["mission_time_s"]
+    assert np.all(times >= episode_lower_bounds_for(cfg, episodes, seed=0))
+    upper = times.mean() + 1.96 * times.std(ddof=1) / math.sqrt(episodes)
+    assert upper >= mission_time_lower_bound_s(cfg, episodes=64)
 
 
 def _static_bound_s(cfg: EnvConfig) -> float:

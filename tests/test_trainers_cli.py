@@ -53,9 +53,17 @@ def test_two_update_smoke_training(tmp_path, flags, agents):
         png = tmp_path / "traj.png"
         proc = run_cli("evaluate", str(out), "--episodes", "4", "--deterministic", "--render", str(png))
         assert proc.returncode == 0, proc.stderr
-        assert "greedy" in proc.stdout and png.stat().st_size > 0
+        assert png.stat().st_size > 0
+        for line in ("greedy: mission time", "planner: mission time", "paired difference (trained - greedy)",
+                     "paired difference (trained - planner)", "paired difference (greedy - planner)",
+                     "trained / planner"):
+            assert line in proc.stdout, line
         report = json.loads((out / "evaluation.json").read_text())
-        for who in ("policy", "greedy"):
+        greedy_minus_planner = report["reference_minus_planner_s"]["greedy"]
+        assert greedy_minus_planner["ci95"][0] <= greedy_minus_planner["mean"] <= greedy_minus_planner["ci95"][1]
+        assert report["ratio_to_planner"] == report["policy"]["mission_time_s"]["mean"] / \
+            report["planner"]["mission_time_s"]["mean"]
+        for who in ("policy", "greedy", "planner"):
             summary = report[who]
             assert summary["episodes"] == 4
             assert {"mean", "median", "ci95"} <= set(summary["mission_time_s"])

@@ -154,40 +154,53 @@ def evaluate(policy: Policy, config: EnvConfig, layout: str = "hybrid", episodes
 
     Returns ``{"policy": summary, "references": {name: summary}, "paired_difference_s": {name: {"mean",
     "ci95"}}, "lower_bound_s": mean per-episode bound}`` and, with a planner reference,
-    ``"ratio_to_planner"`` (mean time / planner's). A difference is ``policy - reference`` per episode,
-    so a negative one means ``policy`` is faster. Up to ``chunk_episodes`` episodes the numbers are
+    ``"ratio_to_planner"`` (mean time / planner's) and ``"reference_minus_planner_s"`` ({name: {"mean",
+    "ci95"}} for every other reference, e.g. greedy - planner). A difference is ``policy - reference``
+    per episode, so a negative one means ``policy`` is faster. Up to ``chunk_episodes`` episodes the numbers are
     those of one :func:`run_episodes` batch; beyond, a policy that samples from its own generator
     draws in another order, and sums are added per chunk (the same to rounding).
     """
     policy_stats = EpisodeStats()
     reference_stats = {name: EpisodeStats() for name in references}
     differences = {name: RunningMoments() for name in references}
+    against_planner = {name: RunningMoments() for name in references if name != "planner" and "planner" in references}
     bounds = RunningMoments()
     for start in range(0, episodes, chunk_episodes):
         size, chunk_seed = min(chunk_episodes, episodes - start), seed + start
         results = run_episodes(policy, config, layout, size, chunk_seed)
         policy_stats.add(results)
+        reference_times = {}
         for name, reference in references.items():
             reference_results = run_episodes(reference, config, layout, size, chunk_seed)
             reference_stats[name].add(reference_results)
-            differences[name].add(results["mission_time_s"] - reference_results["mission_time_s"])
+            reference_times[name] = reference_results["mission_time_s"]
+            differences[name].add(results["mission_time_s"] - reference_times[name])
+        for name, moments in against_planner.items():
+            moments.add(reference_times[name] - reference_times["planner"])
         bounds.add(episode_lower_bounds_for(config, size, chunk_seed))
     report: dict[str, Any] = {"policy": policy_stats.summary(),
                               "references": {name: stats.summary() for name, stats in reference_stats.items()},
                               "paired_difference_s": {}, "lower_bound_s": bounds.mean}
-    for name, moments in differences.items():
-        mean, half = moments.ci95()
-        report["paired_difference_s"][name] = {"mean": mean, "ci95": [mean - half, mean + half]}
+    report["paired_difference_s"] = {name: mean_and_ci(moments) for name, moments in differences.items()}
     if "planner" in references:
         report["ratio_to_planner"] = policy_stats.mission_time.mean / reference_stats["planner"].mission_time.mean
+        report["reference_minus_planner_s"] = {name: mean_and_ci(moments) for name, moments in against_planner.items()}
     return report
+
+
+def mean_and_ci(moments: RunningMoments) -> dict[str, Any]:
+    """``{"mean", "ci95": [low, high]}`` of a paired difference."""
+    mean, half = moments.ci95()
+    return {"mean": mean, "ci95": [mean - half, mean + half]}
 
 
 def format_references(name: str, report: dict[str, Any]) -> list[str]:
     """Lines that print :func:`evaluate`'s references and paired differences beside a method called ``name``."""
     lines = [format_summary(ref, summary) for ref, summary in report["references"].items()]
-    for ref, diff in report["paired_difference_s"].items():
-        lines.append(f"paired difference ({name} - {ref}): {diff['mean']:+.2f} s "
+    pairs = [(name, ref, diff) for ref, diff in report["paired_difference_s"].items()]
+    pairs += [(ref, "planner", diff) for ref, diff in report.get("reference_minus_planner_s", {}).items()]
+    for first, second, diff in pairs:
+        lines.append(f"paired difference ({first} - {second}): {diff['mean']:+.2f} s "
                      f"(95% CI [{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}])")
     lines.append(f"{name} / planner: {report['ratio_to_planner']:.3f}; lower bound on these episodes: "
                  f"{report['lower_bound_s']:.2f} s (no policy's mean is below it)")
