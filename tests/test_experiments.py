@@ -82,16 +82,16 @@ def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
 
 
 def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
-    # Fig. 6's runs are Fig. 4's N = 5 runs: the same hash, so the second experiment copies them.
-    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[5], seeds=1)
-    training = spec.load_experiment("training", quick=True, methods=["hybrid", "greedy"], seeds=1)
-    assert {j.config_hash for j in jobs.make_jobs(users)} == {j.config_hash for j in jobs.make_jobs(training)}
+    # Fig. 5b's 100 Mb runs are Fig. 4's N = 8 runs: the same hash, so the second experiment copies them.
+    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[8], seeds=1)
+    datasize = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[100], seeds=1)
+    assert {j.config_hash for j in jobs.make_jobs(users)} == {j.config_hash for j in jobs.make_jobs(datasize)}
     runner.run_experiment(users, tmp_path, progress=False)
-    report = runner.run_experiment(training, tmp_path, progress=False)
+    report = runner.run_experiment(datasize, tmp_path, progress=False)
     assert report["reused"] == 2 and report["ran"] == 0
-    copied = rows(tmp_path / "training" / "runs.csv")
-    assert all(r["experiment"] == "training" for r in copied)
-    assert (tmp_path / "training" / next(r["history"] for r in copied if r["method"] == "hybrid")).exists()
+    copied = rows(tmp_path / "datasize" / "runs.csv")
+    assert all(r["experiment"] == "datasize" for r in copied)
+    assert (tmp_path / "datasize" / next(r["history"] for r in copied if r["method"] == "hybrid")).exists()
 
 
 def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:
@@ -192,7 +192,9 @@ def test_episode_wall_times_take_the_update_that_counted_each_episode() -> None:
 def test_training_curves_time_to_planner(tmp_path: Path) -> None:
     from trainers.experiments import summary
 
-    experiment = spec.load_experiment("training", methods=["hybrid", "planner"], seeds=2, curve_bin_episodes=2)
+    # Without the data curriculum every episode counts (the next test covers the ramp).
+    experiment = spec.load_experiment("training", methods=["hybrid", "planner"], seeds=2, curve_bin_episodes=2,
+                                      train={"curriculum_data_fraction": 1.0})
     grouped = {("planner", None): [{"seed": "0", "mission_time_s": "20"}, {"seed": "1", "mission_time_s": "20"}]}
     # Seed 0's bins: 40, 30, 21 (<= 1.05 * 20 from the third bin on); seed 1 never gets there.
     curves = {0: [40, 40, 30, 30, 21, 21], 1: [40, 40, 30, 30, 25, 25]}
