@@ -89,3 +89,39 @@ def test_model_doc_code_references_exist_and_cover_physics():
     cited = {dotted.split(".")[1] for dotted in references if dotted.startswith("physics.")}
     missing = sorted(set(physics.__all__) - cited)
     assert not missing, f"docs/model.md does not cite physics.{missing} as code"
+
+
+# `tests/test_faults.py::test_name`, a bare `test_name` after it in the same line (the same file), or a
+# whole file, `tests/test_validation.py`.
+TEST_REFERENCE = re.compile(r"`(tests/\w+\.py)(?:::(\w+))?`|`(test_\w+)`")
+
+
+def _test_functions(path: Path) -> set[str]:
+    import ast
+
+    return {node.name for node in ast.parse(path.read_text()).body
+            if isinstance(node, ast.FunctionDef) and node.name.startswith("test_")}
+
+
+def test_reliability_doc_names_existing_tests():
+    """docs/reliability.md shows each promise by a test: every test it names is a test function of the
+    file it names (a renamed or removed test would leave a promise without its proof)."""
+    broken, named = [], 0
+    for number, line in enumerate((ROOT / "docs" / "reliability.md").read_text().splitlines(), 1):
+        file = None
+        for path, name, bare in TEST_REFERENCE.findall(line):
+            if path:
+                file = ROOT / path
+                if not file.exists():
+                    broken.append(f"line {number}: {path} does not exist")
+                    continue
+            test = name or bare
+            if not test:
+                continue
+            named += 1
+            if file is None or not file.exists():
+                broken.append(f"line {number}: {test} follows no test file")
+            elif test not in _test_functions(file):
+                broken.append(f"line {number}: {file.relative_to(ROOT)} has no {test}")
+    assert named >= 20, f"docs/reliability.md names only {named} tests; has its format changed?"
+    assert not broken, broken

@@ -82,9 +82,13 @@ def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
 
 
 def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
-    # Fig. 5b's 100 Mb runs are Fig. 4's N = 8 runs: the same hash, so the second experiment copies them.
-    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[8], seeds=1)
-    datasize = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[100], seeds=1)
+    # Fig. 5b's 100 Mb point is Fig. 4's N = 8: with the same TrainConfig (these values on top of either
+    # spec's pins) the jobs have the same hashes, so the second experiment copies the first's runs.
+    same_train = {"curriculum_data_fraction": 1.0, "learning_rate": 3e-4, "model_scale_log_std_init": None}
+    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[8], seeds=1,
+                                 train=same_train)
+    datasize = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[100], seeds=1,
+                                    train=same_train)
     assert {j.config_hash for j in jobs.make_jobs(users)} == {j.config_hash for j in jobs.make_jobs(datasize)}
     runner.run_experiment(users, tmp_path, progress=False)
     report = runner.run_experiment(datasize, tmp_path, progress=False)

@@ -8,10 +8,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import errno
+import math
 import os
 import re
 import shutil
 import signal
+import stat
 import struct
 import subprocess
 import sys
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import uav_marl
@@ -30,6 +32,7 @@ from trainers.cli import main as cli_main
 from trainers.experiments.store import RUN_FIELDS
 from uav_marl import CHANNEL_AGENT, CONTINUOUS_AGENT, ConfigError, EnvConfig, UAVSemComVector
 from uav_marl.baselines import greedy, hover, make_random
+from uav_marl.config import JOINT_CHANNEL_CODES_MAX
 from uav_marl.evaluation import evaluate, run_episodes
 
 
@@ -75,6 +78,65 @@ def test_parse_failures_are_one_config_error_line(flag, text, expected, tmp_path
     assert len(err.splitlines()) == 1 and err.startswith("config error: ") and expected in err, err
 
 
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("reward_scale", 1e300, "reward_scale: 1e+300 is out of range; allowed (0, 1000]"),  # NaN inside torch
+    ("hidden_sizes", [100000000], "hidden_sizes[0]: 100000000 is out of range; allowed [1, 1024]"),  # hung
+    ("hidden_sizes", [8] * 9, "hidden_sizes: 9 hidden layers; allowed 1 to 8"),
+    ("adam_eps", 1e-300, "adam_eps: 1e-300 is out of range; allowed [1e-12, 1]"),  # 0 in float32: 0 / 0
+    ("adam_eps", 1e300, "adam_eps: 1e+300 is out of range; allowed [1e-12, 1]"),
+    ("clip_coef", 1e300, "clip_coef: 1e+300 is out of range; allowed (0, 1]"),
+    ("ent_coef", 1e300, "ent_coef: 1e+300 is out of range; allowed [0, 1]"),
+    ("vf_coef", 1e300, "vf_coef: 1e+300 is out of range; allowed [0, 10]"),
+    ("max_grad_norm", 1e300, "max_grad_norm: 1e+300 is out of range; allowed (0, 1e+06]"),
+    ("target_kl", 1e300, "target_kl: 1e+300 is out of range; allowed (0, 1]"),
+    ("potential_shaping", 1e300, "potential_shaping: 1e+300 is out of range; allowed [0, 1e+06]"),
+    ("checkpoint_every", 10**30, "checkpoint_every: 1000000000000000000000000000000 is out of range; "
+                                 "allowed [1, 1000000]"),
+    ("seed", 2**64, "seed: 18446744073709551616 is out of range; allowed [0, 9223372036854775807]"),  # a traceback
+])
+def test_train_config_extremes_are_refused_naming_the_field_and_range(field, value, message):
+    from trainers.config import build_configs
+
+    with pytest.raises(ConfigError) as err:
+        build_configs({field: value})
+    assert str(err.value) == message
+
+
+def test_an_extreme_train_value_from_the_command_line_is_one_config_error_line(tmp_path, capsys):
+    assert cli_main(["train", "--out", str(tmp_path / "run"), "--steps", "8", "--set",
+                     "train.reward_scale=1e300"]) == 2
+    assert capsys.readouterr().err == "config error: reward_scale: 1e+300 is out of range; allowed (0, 1000]\n"
+    assert not (tmp_path / "run").exists()
+
+
+def test_training_at_the_edges_of_the_train_ranges_stays_finite():
+    """The bounded TrainConfig fields at their tops (adam_eps at its bottom; target_kl null, so that every
+    epoch runs), learning_rate 1 without annealing and an entropy bonus pushing every log std up (clamped
+    to log_std_init's range, or exp overflows within 10 updates), on an env whose rewards are at the top
+    of theirs too (about -3e9 per slot): every weight and every loss stays finite over 12 updates."""
+    import torch
+
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+
+    config = TrainConfig(num_envs=2, rollout_steps=4, steps=96, episodes=None, layout="triple",
+                         hidden_sizes=(1024, 1, 1, 1, 1, 1, 1, 1), reward_scale=1e3, potential_shaping=1e6,
+                         adam_eps=1e-12, clip_coef=1.0, ent_coef=1.0, vf_coef=10.0, max_grad_norm=1e6,
+                         learning_rate=1.0, anneal_lr=False, clip_vloss=True)
+    env = EnvConfig(slot_s=1e3, max_time_s=3e3, time_penalty_per_s=1e6, fail_penalty=-1e9,
+                    out_of_area_penalty=-1e9)
+    result = train(config, env)
+    for agent, learner in result.learners.items():
+        for name, tensor in learner.state_dict().items():
+            if isinstance(tensor, torch.Tensor) and tensor.is_floating_point():
+                assert torch.isfinite(tensor).all(), (agent, name)
+    assert len(result.updates) == 12
+    for row in result.updates:  # explained_variance is NaN by definition when the returns do not vary
+        losses = {key: value for key, value in row.items()
+                  if key.startswith("losses/") and not key.endswith("/explained_variance")}
+        assert all(math.isfinite(value) for value in losses.values()), (row["update"], losses)
+
+
 def _field_values(f: dataclasses.Field, annotation: typing.Any) -> st.SearchStrategy:
     """Values from a field's declared range, its two edges drawn often (a log-uniform draw covers the
     decades of a wide positive range, which a uniform draw would spend near its top)."""
@@ -95,39 +157,115 @@ def _field_values(f: dataclasses.Field, annotation: typing.Any) -> st.SearchStra
     return values
 
 
-def _drawn_configs() -> st.SearchStrategy:
-    """EnvConfig keyword sets: each field its default or a value from its declared range."""
+def _unit_fraction() -> st.SearchStrategy:
+    return st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0))
+
+
+def _quality_weights() -> st.SearchStrategy:
+    """Weights whose Q(eta) passes the curve check for every eta_min: w2 >= 0 and w3 >= 1e-6 keep the log's
+    argument in [1e-6, 1e9], so |w1| <= 20 and |w4| <= 500 keep |Q| below 1000; and the declared edges
+    w1 = +-1e3, w4 = +-1e3, where the log's argument is 1 and Q is w4."""
+    def edged(low: float, high: float) -> st.SearchStrategy:
+        return st.one_of(st.sampled_from([low, high]), st.floats(low, high))
+
+    drawn = st.tuples(edged(-20.0, 20.0), edged(0.0, 1e3), edged(1e-6, 1e3), edged(-500.0, 500.0))
+    edges = st.sampled_from([(1e3, 0.0, 1.0, 0.0), (-1e3, 0.0, 1.0, 0.0), (0.0, 0.0, 1.0, 1e3), (0.0, 0.0, 1.0, -1e3)])
+    return st.one_of(drawn, edges)
+
+
+def _joint_users_max(num_channels: int) -> int:
+    """The most users whose joint channel code space, (M + 1)^N, EnvConfig accepts."""
+    users = 1
+    while (num_channels + 1) ** (users + 1) <= JOINT_CHANNEL_CODES_MAX:
+        users += 1
+    return users
+
+
+@st.composite
+def _drawn_configs(draw: st.DrawFn) -> dict:
+    """EnvConfig keyword sets: each field its default or a value from its declared range, edges included.
+    The fields that EnvConfig's cross-field conditions tie together are then drawn, group by group, to
+    meet them (a start inside the area, T_max a whole number of slots, at most 1000, an ordered CNR window
+    at least 1 dB wide, a bounded Q(eta)), except that each group keeps an independent draw one time in
+    eight (T_max: less than one slot), so that about one config in five is refused, with a ConfigError."""
     hints = typing.get_type_hints(EnvConfig)
-    drawn = {f.name: st.one_of(st.just(f.default), _field_values(f, hints[f.name]))
-             for f in dataclasses.fields(EnvConfig) if f.name != "user_positions_m"}
-    return st.fixed_dictionaries(drawn)
+    values = {f.name: draw(st.one_of(st.just(f.default), _field_values(f, hints[f.name])))
+              for f in dataclasses.fields(EnvConfig) if f.name != "user_positions_m"}
+
+    def consistent() -> bool:  # sampled_from, not integers(), which favours its edges
+        return draw(st.sampled_from([True] * 7 + [False]))
+
+    if consistent():
+        area = values["area_size_m"]
+        values["uav_start_xy_m"] = (draw(_unit_fraction()) * area, draw(_unit_fraction()) * area)  # f * L <= L
+    if not consistent():
+        values["max_time_s"] = values["slot_s"] * draw(st.floats(0.0, 1.0, exclude_max=True))
+    else:
+        slots = draw(st.sampled_from([*range(1, 13), None]))
+        if slots is None:  # both at the top of their ranges: 1000 slots of 1000 s
+            values["slot_s"], values["max_time_s"] = 1e3, 1e6
+        else:
+            values["max_time_s"] = values["slot_s"] * slots
+    if consistent():
+        low_db = draw(st.one_of(st.sampled_from([-300.0, 299.0]), st.floats(-300.0, 299.0)))
+        width_db = draw(st.one_of(st.sampled_from([1.0, 600.0]), st.floats(1.0, 600.0)))
+        values["cnr_obs_range_db"] = (low_db, min(low_db + width_db, 300.0))
+    if consistent():
+        values["quality_weights"] = draw(st.one_of(st.just(EnvConfig().quality_weights), _quality_weights()))
+    if values["channel_action"] == "joint":  # the largest code space that fits, not a refusal
+        values["num_users"] = min(values["num_users"], _joint_users_max(values["num_channels"]))
+    return values
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# Sized for a 2-core machine: about 3 s (a stepped config runs until every copy has ended an episode).
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(overrides=_drawn_configs(), layout=st.sampled_from(["hybrid", "ep", "triple"]),
        engine=st.sampled_from(["kernel", "reference"]))
 def test_configs_from_the_declared_ranges_are_refused_or_step_finite(overrides, layout, engine):
     try:
         config = EnvConfig(**overrides)
     except ConfigError:
+        event("refused with ConfigError")
         return
+    event("stepped")
     with np.errstate(over="raise", divide="raise", invalid="raise"):  # an overflow is a failure, not a warning
-        _step_and_check_finite(UAVSemComVector(2, layout, config, engine=engine))
+        _step_until_every_episode_ended(UAVSemComVector(2, layout, config, engine=engine))
 
 
-def _step_and_check_finite(sim: UAVSemComVector) -> None:
+def _step_until_every_episode_ended(sim: UAVSemComVector) -> None:
+    """Greedy first, then random actions (every third step at the corners of the continuous boxes) until
+    each copy has ended an episode, which T_max bounds by max_steps slots."""
     random_policy = make_random(0)
     obs, _ = sim.reset(seed=0)
-    for step in range(4):
+    _check_in_spaces(sim, obs, "reset")
+    ended = np.zeros(sim.num_envs, dtype=bool)
+    for step in range(sim.config.max_steps):
         actions = greedy(obs, sim) if step == 0 else random_policy(obs, sim)
-        if step == 3:  # the corners of the continuous boxes
+        if step % 3 == 2:
             actions = {agent: (np.sign(a) if agent != CHANNEL_AGENT else a) for agent, a in actions.items()}
-        obs, rewards, _, _, info = sim.step(actions)
-        arrays = {**obs, **{f"reward {agent}": r for agent, r in rewards.items()},
-                  **{key: value for key, value in info.items() if key != "final_obs"}, "state": sim.state()}
+        obs, rewards, terminated, truncated, info = sim.step(actions)
+        ended |= terminated | truncated
+        state = sim.state()
+        arrays = {**{f"reward {agent}": r for agent, r in rewards.items()},
+                  **{key: value for key, value in info.items() if key != "final_obs"}, "state": state}
         for name, value in arrays.items():
             value = np.asarray(value)
-            assert value.dtype.kind not in "fc" or np.isfinite(value).all(), (name, sim.config)
+            assert value.dtype.kind not in "fc" or np.isfinite(value).all(), (name, step, sim.config)
+        assert all(sim.state_space.contains(row) for row in state), (step, state, sim.config)
+        _check_in_spaces(sim, obs, f"step {step}")
+        if "final_obs" in info:
+            _check_in_spaces(sim, info["final_obs"], f"final_obs of step {step}")
+        if ended.all():
+            return
+    raise AssertionError(f"copies {np.flatnonzero(~ended)} still running after max_steps = {sim.config.max_steps}")
+
+
+def _check_in_spaces(sim: UAVSemComVector, obs: dict[str, np.ndarray], when: str) -> None:
+    """Every copy's observation of every agent finite and inside the agent's observation space."""
+    for agent in sim.agents:
+        space = sim.observation_space(agent)
+        for copy, row in enumerate(obs[agent]):
+            assert np.isfinite(row).all() and space.contains(row), (when, agent, copy, row, sim.config)
 
 
 # Evaluation in bounded chunks; paths checked before it runs ----------------------------------------
@@ -446,6 +584,68 @@ def test_train_into_a_non_empty_directory_needs_resume_or_force(tmp_path, capsys
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "notes.txt").read_text() == "someone's notes"
 
 
+@pytest.fixture(scope="module")
+def later_run(trained_run, tmp_path_factory):
+    """trained_run continued to update 4 in another directory: what another process could have written."""
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+
+    out = Path(shutil.copytree(trained_run, tmp_path_factory.mktemp("later") / "run"))
+    train(TrainConfig(num_envs=2, rollout_steps=4, steps=32, episodes=None, hidden_sizes=(8,)),
+          EnvConfig(ref_gain_db=-30.0, max_time_s=3.0), out_dir=out, resume=True)
+    return out
+
+
+def _written_just_before_the_lock(monkeypatch, module, source: Path) -> None:
+    """``module.hold_directory`` with another run writing ``source``'s files into the directory just
+    before the lock is taken: after the checks and reads that happened before the lock (the race)."""
+    real = module.hold_directory
+
+    def hold(directory, *args, **kwargs):
+        shutil.copytree(source, directory, dirs_exist_ok=True, ignore=shutil.ignore_patterns(".lock"))
+        return real(directory, *args, **kwargs)
+
+    monkeypatch.setattr(module, "hold_directory", hold)
+
+
+def test_a_run_that_starts_in_a_directory_before_it_is_held_is_seen(trained_run, tmp_path, monkeypatch, capsys):
+    import trainers.cli
+
+    run = tmp_path / "run"
+    _written_just_before_the_lock(monkeypatch, trainers.cli, trained_run)
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["train", "--out", str(run), *TINY_TRAIN, "--steps", "8"])
+    assert exit_info.value.code == 2 and f"{run} already holds a run" in capsys.readouterr().err
+    assert (run / "checkpoint.pt").read_bytes() == (trained_run / "checkpoint.pt").read_bytes()
+
+
+@pytest.mark.parametrize("caller", ["uav-marl train --resume", "trainers.loop.train"])
+def test_the_checkpoint_to_resume_is_read_with_the_directory_held(caller, run_copy, later_run, monkeypatch,
+                                                                   capsys):
+    import trainers.cli
+    import trainers.loop
+    from trainers.config import TrainConfig
+
+    _written_just_before_the_lock(monkeypatch, trainers.cli if caller.startswith("uav-marl") else trainers.loop,
+                                  later_run)  # update 4 replaces update 2 after the resume rules were checked
+    if caller.startswith("uav-marl"):
+        assert cli_main(["train", "--resume", "--out", str(run_copy), "--steps", "48", "--quiet"]) == 0
+        assert "from update 4 " in capsys.readouterr().err
+    else:
+        result = trainers.loop.train(TrainConfig(num_envs=2, rollout_steps=4, steps=48, episodes=None,
+                                                 hidden_sizes=(8,)),
+                                     EnvConfig(ref_gain_db=-30.0, max_time_s=3.0), out_dir=run_copy, resume=True)
+        assert result.start_step == 32
+
+
+def test_a_refused_directory_is_left_as_it_was(tmp_path):
+    (tmp_path / "notes.txt").write_text("someone's notes")
+    (tmp_path / "draft.tmp").write_text("someone's draft")
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--out", str(tmp_path), *TINY_TRAIN, "--steps", "8"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["draft.tmp", "notes.txt"]  # no lock file either
+
+
 def _trained_once(out: Path) -> int:
     """A tiny run in ``out`` (one update); returns the update its checkpoint holds."""
     from trainers.checkpoint import load_checkpoint
@@ -479,6 +679,44 @@ def test_sigterm_during_a_checkpoint_write_removes_tmp_files_and_keeps_the_previ
     assert not list(tmp_path.glob("*.tmp"))
     assert load_checkpoint(tmp_path)["loop"]["update"] == update
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is the run's only
+
+
+def test_sigterm_while_a_history_is_written_removes_its_tmp_file(tmp_path, monkeypatch):
+    """A sweep ended by SIGTERM while a job's history is renamed into histories/: its NAME.csv.gz.tmp goes
+    (as the results folder's own *.tmp files); a job run directory, with a lock of its own, is its job's."""
+    from trainers.experiments.store import HISTORIES
+
+    users = tmp_path / "users"
+    job_dir = users / "runs" / "a-job"
+    job_dir.mkdir(parents=True)
+    (job_dir / ".lock").touch()
+    (job_dir / "checkpoint.pt.x1.tmp").write_text("the job's own, for its holder to remove")
+    real_replace = Path.replace
+
+    def sigterm_before_renaming_a_history(self, target):
+        if self.name.endswith(".csv.gz.tmp"):
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_replace(self, target)
+
+    monkeypatch.setattr(Path, "replace", sigterm_before_renaming_a_history)
+    assert cli_main(["experiment", "users", "--quick", "--out", str(tmp_path), "--no-progress"]) == 130
+    assert list((users / HISTORIES).iterdir()) == [] and not list(users.glob("*.tmp"))
+    assert (job_dir / "checkpoint.pt.x1.tmp").exists()
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
+def test_atomic_writes_get_the_mode_the_umask_gives(tmp_path, umask):
+    """As a file opened for writing would (mkstemp alone makes 0600)."""
+    from trainers.checkpoint import atomic_write_text
+
+    previous = os.umask(umask)
+    try:
+        atomic_write_text(tmp_path / "config.yaml", "seed: 0\n")
+        (tmp_path / "opened.txt").write_text("for comparison")
+    finally:
+        os.umask(previous)
+    modes = {name: stat.S_IMODE((tmp_path / name).stat().st_mode) for name in ("config.yaml", "opened.txt")}
+    assert modes == {"config.yaml": 0o666 & ~umask, "opened.txt": 0o666 & ~umask}, modes
 
 
 def test_a_full_disk_is_one_line_naming_enospc_and_the_previous_checkpoint_stays(tmp_path, monkeypatch, capsys):
@@ -524,12 +762,17 @@ def users_runs(tmp_path):
     runs = tmp_path / "users" / "runs.csv"
     runs.parent.mkdir()
     for job in jobs.make_jobs(experiment):
-        store.append_run(runs, {"experiment": "users", "method": job.method, "x": store.fmt_x(job.x),
-                                "seed": job.seed, "config_hash": job.config_hash, "mission_time_s": 30.0 + job.seed,
-                                "mission_time_std": 1.0, "mission_time_ci95": 0.5, "success_rate": 1.0, "eta": 0.5,
-                                "quality": 0.85, "energy_j": 0.05, "train_episodes": 0, "eval_episodes": 4,
-                                "wall_s": 0.1, "finished_at": "2026-12-14T00:00:00+00:00"})
+        store.append_run(runs, _run_row(method=job.method, x=store.fmt_x(job.x), seed=job.seed,
+                                        config_hash=job.config_hash, mission_time_s=30.0 + job.seed))
     return experiment, runs
+
+
+def _run_row(**cells) -> dict:
+    """A complete runs.csv row of the 'users' experiment, with ``cells`` changed."""
+    return {"experiment": "users", "method": "hybrid", "x": "4", "seed": 0, "config_hash": "0123456789abcdef",
+            "mission_time_s": 30.0, "mission_time_std": 1.0, "mission_time_ci95": 0.5, "success_rate": 1.0,
+            "eta": 0.5, "quality": 0.85, "energy_j": 0.05, "train_episodes": 0, "eval_episodes": 4, "wall_s": 0.1,
+            "finished_at": "2026-12-14T00:00:00+00:00", **cells}
 
 
 def _damage_cell(runs: Path, line: int, column: str, text: str) -> str:
@@ -588,12 +831,48 @@ def test_a_duplicated_runs_row_counts_once(users_runs):
         assert summarise_experiment(experiment, runs.parent) == expected
 
 
-def test_a_non_finite_result_is_not_written(tmp_path):
+@pytest.mark.parametrize(("column", "value", "problem"), [
+    ("mission_time_s", float("inf"), "mission_time_s = 'inf' is not finite"),
+    ("mission_time_s", np.float32("inf"), "mission_time_s = 'inf' is not finite"),  # no subclass of float
+    ("energy_j", np.float64("-inf"), "energy_j = '-inf' is not finite"),
+    ("eta", "nan", "eta = 'nan' is not finite"),  # a string: not the missing value a float NaN is written as
+    ("quality", "inf", "quality = 'inf' is not finite"),
+    ("wall_s", "abc", "wall_s = 'abc' is not a number"),
+    ("train_episodes", np.inf, "train_episodes = 'inf' is not an integer"),
+    ("seed", None, "seed = '' is not an integer"),
+])
+def test_a_non_finite_result_is_not_written(tmp_path, column, value, problem):
+    """What read_runs would skip is refused at write, naming the column; nothing is written."""
     from trainers.experiments.store import append_run
 
-    with pytest.raises(ValueError, match="mission_time_s = inf is not finite"):
-        append_run(tmp_path / "runs.csv", {"config_hash": "0123456789abcdef", "mission_time_s": float("inf")})
+    with pytest.raises(ValueError) as err:
+        append_run(tmp_path / "runs.csv", _run_row(**{column: value}))
+    assert str(err.value) == f"{tmp_path / 'runs.csv'}: {problem}; the row of job 0123456789abcdef is not written"
     assert not (tmp_path / "runs.csv").exists()
+
+
+def test_numpy_results_are_written_as_the_numbers_they_hold(tmp_path):
+    from trainers.experiments.store import append_run, read_runs
+
+    runs = tmp_path / "runs.csv"
+    append_run(runs, _run_row(mission_time_s=np.float64(31.5), eta=np.float32("nan"), seed=np.int64(3)))
+    (row,) = read_runs(runs)
+    assert (row["mission_time_s"], row["eta"], row["seed"]) == ("31.5", "", "3")  # NaN: a missing value
+
+
+def test_the_experiment_entry_refuses_a_held_results_folder_in_one_line(tmp_path, capsys):
+    """``python -m trainers.experiments.cli`` as ``uav-marl experiment``: exit status 2, one line; and
+    --plot-only, which rewrites summary.csv and figure.png, takes the lock too."""
+    from trainers.experiments.cli import main as experiment_main
+
+    users = tmp_path / "users"
+    with _held_by_another_process(users, "results folder") as pid:
+        for flags in ([], ["--plot-only"]):
+            assert experiment_main(["users", "--quick", "--out", str(tmp_path), "--no-progress", *flags]) == 2
+            assert capsys.readouterr().err == (
+                f"uav-marl experiment: results folder {users} is in use by another uav-marl process (PID {pid}); "
+                f"wait for it to finish or choose another directory\n"), flags
+        assert sorted(p.name for p in users.iterdir()) == [".lock", "checkpoint.pt"]  # the holder's only
 
 
 def test_a_full_disk_while_flushing_the_csv_logs_is_one_line_naming_the_file(tmp_path):

@@ -120,6 +120,7 @@ def write_atomically(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp's 0600, not the mode open() gives (0644 under umask 022)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -132,6 +133,14 @@ def write_atomically(path: Path, data: bytes) -> None:
             raise WriteError(f"cannot write {path}: {os_error_text(err)}; the previous {path.name} is "
                              f"intact") from None
         raise
+
+
+def current_umask() -> int:
+    """The process's umask, which os.umask reads only by setting it: set back at once, to 0o077 meanwhile,
+    so that a file another thread creates in between is, if anything, less readable."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
 
 
 def os_error_text(err: OSError) -> str:

@@ -145,22 +145,26 @@ def _holds_run(out: Path, backend: str) -> bool:
     return is_checkpoint(out) if backend == "rllib" else (out / CHECKPOINT_NAME).exists()
 
 
-def resumed_run(args: argparse.Namespace,
-                parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig, dict[str, Any] | None]:
-    """The configuration of the run to resume, with the budget flags applied, and (native) its
-    checkpoint, read once here; the resume rules of both backends: --out must hold a checkpoint, and
-    only --episodes / --steps may change."""
-    out = Path(args.out) if args.out else None
-    if out is None:
+def resume_dir(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Path:
+    """The run directory of ``--resume`` (--out), after the resume rules of both backends: --out must
+    hold a checkpoint, and only --episodes / --steps may change."""
+    if not args.out:
         parser.error("--resume needs --out RUN_DIR (the run to continue)")
     explicit = _given(args, CONFIG_FLAGS) + (["--set"] if args.set else [])
     if explicit:
         parser.error(f"--resume continues the run with its own configuration; drop {', '.join(explicit)} "
                      f"(only --episodes/--steps may extend the budget)")
+    out = Path(args.out)
     # A mistyped RUN_DIR must not quietly start a fresh full-budget run.
     if not _holds_run(out, args.backend):
         what = "RLlib checkpoint" if args.backend == "rllib" else CHECKPOINT_NAME
         parser.error(f"--resume: no {what} in {out}; check the path, or drop --resume to start anew")
+    return out
+
+
+def resumed_run(args: argparse.Namespace, out: Path) -> tuple[TrainConfig, EnvConfig, dict[str, Any] | None]:
+    """The configuration of the run to resume in ``out``, with the budget flags applied, and (native)
+    its checkpoint, read once here (with ``out`` held: no other run can replace it meanwhile)."""
     checkpoint = None
     if args.backend == "rllib":
         meta = read_checkpoint_meta(out)
@@ -176,6 +180,18 @@ def resumed_run(args: argparse.Namespace,
     return _with_budget(args, train_config), env_config, checkpoint
 
 
+def check_new_run_dir(args: argparse.Namespace, parser: argparse.ArgumentParser, out: Path) -> None:
+    """Without --force, a new run needs an empty or new ``out``."""
+    if args.force:
+        return
+    if _holds_run(out, args.backend):
+        parser.error(f"{out} already holds a run; pass --resume to continue it, --force to start anew there, "
+                     f"or choose another --out")
+    if _entries(out):
+        parser.error(f"--out: {out} is not empty ({', '.join(_entries(out)[:5])}); choose an empty or new "
+                     f"directory, or pass --force to train there anyway")
+
+
 def train_main(argv: Sequence[str]) -> int:
     parser = train_parser()
     args = parser.parse_args(list(argv))
@@ -187,25 +203,27 @@ def train_main(argv: Sequence[str]) -> int:
         parser.error(f"--num-env-runners: {args.num_env_runners} is out of range; allowed [0, inf)")
     if args.backend == "native" and _given(args, RLLIB_FLAGS):
         parser.error(f"{', '.join(_given(args, RLLIB_FLAGS))}: only with --backend rllib")
-    checkpoint = None
     if args.resume and args.force:
         parser.error("--force starts anew and --resume continues: give one")
-    holder = lock_holder(Path(args.out)) if args.out else None
-    if holder is not None:  # before the checkpoint of a resume is read, or the directory checked
-        raise DirectoryInUse(in_use_message(Path(args.out), holder, "run directory"))
+    if args.out:
+        holder = lock_holder(Path(args.out))
+        if holder is not None:  # a directory in use is reported as that, whatever it holds at the moment
+            raise DirectoryInUse(in_use_message(Path(args.out), holder, "run directory"))
+    # A directory is refused before it is held, so that it is left as it was (no lock file, its *.tmp files
+    # kept). What it holds is then checked again, and the checkpoint to resume read, with it held: a run
+    # that started there in between is seen, and none can replace the checkpoint while it is read.
     if args.resume:
-        train_config, env_config, checkpoint = resumed_run(args, parser)
-        out = Path(args.out)
+        out = resume_dir(args, parser)
     else:
         train_config, env_config = configs_from_args(args, parser)
         out = Path(args.out) if args.out else default_run_dir(args.backend, train_config)
-        if not args.force and _holds_run(out, args.backend):
-            parser.error(f"{out} already holds a run; pass --resume to continue it, --force to start anew there, "
-                         f"or choose another --out")
-        if not args.force and _entries(out):
-            parser.error(f"--out: {out} is not empty ({', '.join(_entries(out)[:5])}); choose an empty or new "
-                         f"directory, or pass --force to train there anyway")
+        check_new_run_dir(args, parser, out)
     with hold_directory(out):
+        checkpoint = None
+        if args.resume:
+            train_config, env_config, checkpoint = resumed_run(args, out)
+        else:
+            check_new_run_dir(args, parser, out)
         if args.backend == "rllib":
             from trainers.rllib.launch import launch
 

@@ -26,6 +26,10 @@ from uav_marl.config import field_docs as _field_docs
 from uav_marl.config import spec as _spec
 from uav_marl.vector import LAYOUTS
 
+MAX_HIDDEN_LAYERS = 8
+# The range of the Gaussian heads' log std, at the start (log_std_init) and while learning (trainers.ppo).
+LOG_STD_LOW, LOG_STD_HIGH = -20.0, 2.0
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -40,7 +44,9 @@ class TrainConfig:
     # What to train -----------------------------------------------------------------------------
     layout: str = _spec("hybrid", "agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), "
                         "'triple' (Triple PPO, adds power_agent)", choices=tuple(LAYOUTS))
-    seed: int = _spec(0, "one seed for torch (network init, sampling, minibatches) and the env copies", low=0)
+    # torch.manual_seed takes at most 2^64 - 1; the bound is EnvConfig.placement_seed's.
+    seed: int = _spec(0, "one seed for torch (network init, sampling, minibatches) and the env copies", low=0,
+                      high=2**63 - 1)
 
     # Budget: exactly one of episodes / steps ---------------------------------------------------
     episodes: int | None = _spec(30000, "budget in finished episodes (the paper trains 5000); training stops "
@@ -70,18 +76,20 @@ class TrainConfig:
     learning_rate: float = _spec(6e-4, "Adam step size of actor and critic (6e-4: docs/training.md)", low=0,
                                  low_open=True, high=1)
     anneal_lr: bool = _spec(True, "decay the learning rate linearly to 0 over the budget")
-    adam_eps: float = _spec(1e-5, "Adam epsilon", low=0, low_open=True)
+    # Adam adds eps in float32, where below about 1e-45 it is 0 and a parameter with no gradient gets 0 / 0 = NaN.
+    adam_eps: float = _spec(1e-5, "Adam epsilon", low=1e-12, high=1)
     update_epochs: int = _spec(4, "passes over each rollout per update", low=1, high=1000)
     num_minibatches: int = _spec(4, "minibatches per epoch (the rollout is split evenly)", low=1)
-    clip_coef: float = _spec(0.2, "PPO ratio clip epsilon", low=0, low_open=True)
+    clip_coef: float = _spec(0.2, "PPO ratio clip epsilon", low=0, low_open=True, high=1)
     clip_vloss: bool = _spec(False, "clip the value update around the rollout's values (CleanRL option)")
-    ent_coef: float = _spec(0.0, "entropy bonus coefficient, for every agent", low=0)
-    vf_coef: float = _spec(0.5, "value loss coefficient", low=0)
+    ent_coef: float = _spec(0.0, "entropy bonus coefficient, for every agent", low=0, high=1)
+    vf_coef: float = _spec(0.5, "value loss coefficient", low=0, high=10)
+    # 1e6 is in effect no clipping; the bound keeps it far inside float32, where torch computes the norm.
     max_grad_norm: float = _spec(0.5, "clip the global gradient norm of each loss (actor and critic together)",
-                                 low=0, low_open=True)
+                                 low=0, low_open=True, high=1e6)
     norm_adv: bool = _spec(True, "normalise advantages per minibatch (zero mean, unit std)")
     target_kl: float | None = _spec(None, "stop an update's epochs early when the approximate KL exceeds "
-                                    "this; null never stops", low=0, low_open=True)
+                                    "this; null never stops", low=0, low_open=True, high=1)
     bootstrap_truncation: bool = _spec(False, "true: a copy truncated at T_max bootstraps r + gamma V(final_obs); "
                                        "false (default): T_max ends the task, as its fail_penalty says (see "
                                        "docs/training.md: bootstrapping there traps the learners)")
@@ -92,19 +100,26 @@ class TrainConfig:
                                     "else); the other dimensions from the full reward's GAE (docs/training.md)")
     potential_shaping: float = _spec(0.0, "coef of the potential Phi(s) = -coef mean_n (U_res,n/U)^2 whose "
                                      "shaping gamma Phi(s') - Phi(s) every learner adds to its reward (0 = off); "
-                                     "policy-invariant, dense (docs/training.md); reward units", low=0)
+                                     "policy-invariant, dense (docs/training.md); reward units", low=0, high=1e6)
+    # Rewards are scaled in float32: 1e3 times the env's largest per-slot reward (about 3e9: fail and
+    # out-of-area penalties of 1e9, 1e6 per s over 1000 s slots) plus potential_shaping's 1e6 is about 3e12,
+    # and a return over a 1e5-slot rollout, squared in the value loss, stays below float32's 3.4e38.
     reward_scale: float = _spec(0.1, "rewards are multiplied by this before learning (returns of ~-40..-200 "
-                                "become ~-4..-20); logs keep the env's units", low=0, low_open=True)
+                                "become ~-4..-20); logs keep the env's units", low=0, low_open=True, high=1e3)
 
     # Networks ----------------------------------------------------------------------------------
-    hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP", low=1)
+    # At most MAX_HIDDEN_LAYERS of width 1024: about 8M weights per network, 1 GB with Adam's moments for
+    # every network of Triple PPO; a width of 1e8 would not fit in memory.
+    hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP "
+                                          f"(1 to {MAX_HIDDEN_LAYERS} layers)", low=1, high=1024)
     activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
-    log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=-20, high=2)
+    log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=LOG_STD_LOW,
+                                high=LOG_STD_HIGH)
     model_scale_log_std_init: float | None = _spec(-2.3, "initial log standard deviation of the continuous "
                                                    "agent's N model-scale entries (eta): -2.3 is sigma 0.10 of "
                                                    "the [-1, 1] range, so the exploration noise does not pull "
                                                    "the mean to the bound eta = 1 (benchmarks/eta_bias.py); "
-                                                   "null: log_std_init", low=-20, high=2)
+                                                   "null: log_std_init", low=LOG_STD_LOW, high=LOG_STD_HIGH)
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
@@ -122,7 +137,7 @@ class TrainConfig:
 
     # Bookkeeping -------------------------------------------------------------------------------
     checkpoint_every: int = _spec(25, "updates between two checkpoints (one is always written at the end)",
-                                  low=1)
+                                  low=1, high=10**6)
     torch_threads: int = _spec(1, "torch intra-op threads (small MLPs: 1 is fastest on 2 cores)", low=1, high=256)
 
     def __post_init__(self) -> None:
@@ -131,8 +146,9 @@ class TrainConfig:
             raise ConfigError("episodes/steps: give one budget (both are None)")
         if self.episodes is not None and self.steps is not None:
             raise ConfigError("episodes/steps: give one budget, not both (set the other to null)")
-        if not self.hidden_sizes:
-            raise ConfigError("hidden_sizes: give at least one hidden layer")
+        if not 1 <= len(self.hidden_sizes) <= MAX_HIDDEN_LAYERS:
+            raise ConfigError(f"hidden_sizes: {len(self.hidden_sizes)} hidden layers; allowed 1 to "
+                              f"{MAX_HIDDEN_LAYERS}")
         if self.num_minibatches > self.num_envs * self.rollout_steps:
             raise ConfigError(f"num_minibatches: {self.num_minibatches} exceeds the rollout size "
                               f"num_envs * rollout_steps = {self.num_envs * self.rollout_steps}")

@@ -428,12 +428,13 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
         checkpoint = None
     elif out is None:
         raise ValueError("resume needs out_dir")
-    elif checkpoint is None and (out / CHECKPOINT_NAME).exists():
-        checkpoint = load_checkpoint(out)
-    if checkpoint is not None:
-        check_compatible(checkpoint, cfg, env_config)
-    # One writer per run directory (DirectoryInUse for a second process); SIGTERM cleans up *.tmp.
+    # One writer per run directory (DirectoryInUse for a second process); SIGTERM cleans up *.tmp. The
+    # checkpoint is read with the directory held, so that no other run can replace it in between.
     with hold_directory(out) if out is not None else contextlib.nullcontext():
+        if resume and checkpoint is None and (out / CHECKPOINT_NAME).exists():
+            checkpoint = load_checkpoint(out)
+        if checkpoint is not None:
+            check_compatible(checkpoint, cfg, env_config)
         return _run_to_budget(TrainingRun(cfg, env_config, out, learners, checkpoint), progress,
                               stop_after_updates)
 

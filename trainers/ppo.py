@@ -36,7 +36,7 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from trainers.config import TrainConfig
+from trainers.config import LOG_STD_HIGH, LOG_STD_LOW, TrainConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor.pair_features)
@@ -264,7 +264,9 @@ class Actor(nn.Module):
         if self.state_dependent_std:
             log_std = torch.clamp(self.log_std_head(features), LOG_STD_MIN, LOG_STD_MAX)
         else:
-            log_std = self.log_std
+            # Kept in log_std_init's range: an entropy bonus or a large learning rate would raise it without
+            # bound, until exp(log_std) overflows and the actions are NaN (within the range, the identity).
+            log_std = torch.clamp(self.log_std, LOG_STD_LOW, LOG_STD_HIGH)
         return DiagGaussianDist(out, log_std, squash=self.squash)
 
     def pair_features(self, obs: torch.Tensor) -> torch.Tensor:

@@ -4,8 +4,11 @@ its results folder) for as long as it writes there.
 The lock is ``fcntl.flock`` on ``DIR/.lock``, which holds the holder's PID. The operating system
 releases it when the holder's file is closed, also when the process is killed, so a killed run never
 leaves a stale lock behind. While a directory is held, SIGTERM unwinds the holder like Ctrl-C does
-(``finally`` blocks run; a SIGTERM handler the program set already is kept) and the directory's
-``*.tmp`` files, the halves of atomic writes that did not finish, are removed on the way out.
+(``finally`` blocks run; a SIGTERM handler the program set already is kept) and the ``*.tmp`` files,
+the halves of writes that did not finish, are removed on the way out: the directory's and those of
+the folders the holder names (an experiment's ``histories/``). Not every folder below: an experiment's
+job run directories are held, and cleaned, by their own jobs, and a run directory given by mistake
+(``--force --out ~``) must not lose the ``*.tmp`` files of a whole tree.
 """
 
 from __future__ import annotations
@@ -57,9 +60,11 @@ def in_use_message(directory: Path, pid: int, what: str) -> str:
 
 
 @contextlib.contextmanager
-def hold_directory(directory: str | Path, what: str = "run directory") -> Iterator[Path]:
+def hold_directory(directory: str | Path, what: str = "run directory",
+                   folders: tuple[str, ...] = ()) -> Iterator[Path]:
     """Hold ``directory`` (created if missing) for the block: DirectoryInUse at once if another
-    process holds it; SIGTERM becomes SystemExit(143) in the block; ``*.tmp`` files are removed at its end."""
+    process holds it; SIGTERM becomes SystemExit(143) in the block; at its end, the ``*.tmp`` files of
+    ``directory`` and of its subfolders ``folders`` are removed."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     key = directory.resolve()
@@ -84,8 +89,9 @@ def hold_directory(directory: str | Path, what: str = "run directory") -> Iterat
         with _sigterm_unwinds():
             yield directory
     finally:
-        for leftover in directory.glob("*.tmp"):
-            leftover.unlink(missing_ok=True)
+        for folder in (directory, *(directory / name for name in folders)):
+            for leftover in folder.glob("*.tmp"):
+                leftover.unlink(missing_ok=True)
         del _held[key]
         os.close(fd)
 

@@ -2,7 +2,7 @@
 # `uav-marl train --agents 3` (or --config configs/train/triple.yaml). Every key is a TrainConfig
 # field; unknown keys are errors.
 layout: triple  # agents: 'hybrid' (Hybrid Action, 2 agents), 'ep' (Equal Power, 2 agents), 'triple' (Triple PPO, adds power_agent); allowed one of 'hybrid', 'ep', 'triple' (differs from the TrainConfig default)
-seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, inf)
+seed: 0  # one seed for torch (network init, sampling, minibatches) and the env copies; allowed [0, 9223372036854775807]
 episodes: 30000  # budget in finished episodes (the paper trains 5000); training stops after the update in which it is reached; null to budget by steps; allowed [1, inf)
 steps: null  # budget in env steps (slots summed over copies), rounded up to whole updates; used when episodes is null; allowed [1, inf)
 num_envs: 64  # B, copies of the system stepped together; allowed [1, 4096]
@@ -13,22 +13,22 @@ gamma: 0.99  # discount factor per slot; allowed [0, 1]
 gae_lambda: 0.95  # GAE lambda (0 = one-step TD, 1 = Monte Carlo); allowed [0, 1]
 learning_rate: 0.0006  # Adam step size of actor and critic (6e-4: docs/training.md); allowed (0, 1]
 anneal_lr: true  # decay the learning rate linearly to 0 over the budget; allowed any value
-adam_eps: 1.0e-05  # Adam epsilon; allowed (0, inf)
+adam_eps: 1.0e-05  # Adam epsilon; allowed [1e-12, 1]
 update_epochs: 4  # passes over each rollout per update; allowed [1, 1000]
 num_minibatches: 4  # minibatches per epoch (the rollout is split evenly); allowed [1, inf)
-clip_coef: 0.2  # PPO ratio clip epsilon; allowed (0, inf)
+clip_coef: 0.2  # PPO ratio clip epsilon; allowed (0, 1]
 clip_vloss: false  # clip the value update around the rollout's values (CleanRL option); allowed any value
-ent_coef: 0.0  # entropy bonus coefficient, for every agent; allowed [0, inf)
-vf_coef: 0.5  # value loss coefficient; allowed [0, inf)
-max_grad_norm: 0.5  # clip the global gradient norm of each loss (actor and critic together); allowed (0, inf)
+ent_coef: 0.0  # entropy bonus coefficient, for every agent; allowed [0, 1]
+vf_coef: 0.5  # value loss coefficient; allowed [0, 10]
+max_grad_norm: 0.5  # clip the global gradient norm of each loss (actor and critic together); allowed (0, 1e+06]
 norm_adv: true  # normalise advantages per minibatch (zero mean, unit std); allowed any value
-target_kl: null  # stop an update's epochs early when the approximate KL exceeds this; null never stops; allowed (0, inf)
+target_kl: null  # stop an update's epochs early when the approximate KL exceeds this; null never stops; allowed (0, 1]
 bootstrap_truncation: false  # true: a copy truncated at T_max bootstraps r + gamma V(final_obs); false (default): T_max ends the task, as its fail_penalty says (see docs/training.md: bootstrapping there traps the learners); allowed any value
 normalize_obs: false  # standardise each learner's observations by running mean and variance (kept in checkpoints; frozen in predict); allowed any value
 utility_advantage: true  # the continuous agent's eta dimensions learn from their own advantage, w_n (u_n - V_u,n(s)) of the utility part of the reward (eta changes nothing else); the other dimensions from the full reward's GAE (docs/training.md); allowed any value
-potential_shaping: 0.0  # coef of the potential Phi(s) = -coef mean_n (U_res,n/U)^2 whose shaping gamma Phi(s') - Phi(s) every learner adds to its reward (0 = off); policy-invariant, dense (docs/training.md); reward units; allowed [0, inf)
-reward_scale: 0.1  # rewards are multiplied by this before learning (returns of ~-40..-200 become ~-4..-20); logs keep the env's units; allowed (0, inf)
-hidden_sizes: [64, 64]  # hidden layer widths of every actor and critic MLP; allowed [1, inf)
+potential_shaping: 0.0  # coef of the potential Phi(s) = -coef mean_n (U_res,n/U)^2 whose shaping gamma Phi(s') - Phi(s) every learner adds to its reward (0 = off); policy-invariant, dense (docs/training.md); reward units; allowed [0, 1e+06]
+reward_scale: 0.1  # rewards are multiplied by this before learning (returns of ~-40..-200 become ~-4..-20); logs keep the env's units; allowed (0, 1000]
+hidden_sizes: [64, 64]  # hidden layer widths of every actor and critic MLP (1 to 8 layers); allowed [1, 1024]
 activation: tanh  # hidden activation; allowed one of 'tanh', 'relu'
 log_std_init: -0.5  # initial log standard deviation of the Gaussian heads; allowed [-20, 2]
 model_scale_log_std_init: -2.3  # initial log standard deviation of the continuous agent's N model-scale entries (eta): -2.3 is sigma 0.10 of the [-1, 1] range, so the exploration noise does not pull the mean to the bound eta = 1 (benchmarks/eta_bias.py); null: log_std_init; allowed [-20, 2]
@@ -37,5 +37,5 @@ initial_power: max  # where the power dimensions' mean starts: 'max' (the head's
 squash_actions: false  # Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), instead of a Gaussian clipped into the space: reaches the bounds smoothly; allowed any value
 squash_model_scales: false  # the continuous agent's N model-scale entries (eta) alone are tanh(u), u Gaussian (log-probs with the tanh Jacobian); its powers and move stay clipped Gaussians: eta near 1 without the clip's pull to the bound; allowed any value
 state_dependent_std: false  # Gaussian log-std from a head on the actor features instead of a free parameter per dimension; allowed any value
-checkpoint_every: 25  # updates between two checkpoints (one is always written at the end); allowed [1, inf)
+checkpoint_every: 25  # updates between two checkpoints (one is always written at the end); allowed [1, 1000000]
 torch_threads: 1  # torch intra-op threads (small MLPs: 1 is fastest on 2 cores); allowed [1, 256]

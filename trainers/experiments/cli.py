@@ -17,6 +17,7 @@ from trainers.experiments.runner import run_experiment
 from trainers.experiments.spec import EXPERIMENTS, load_experiment
 from trainers.experiments.store import RunsFileError, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
+from trainers.rundir import DirectoryInUse, hold_directory
 from uav_marl.config import ConfigError
 
 
@@ -53,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
         return 130
-    except RunsFileError as err:
+    except (RunsFileError, DirectoryInUse) as err:
         print(f"uav-marl experiment: {err}", file=sys.stderr)
         return 2
     finally:
@@ -100,9 +101,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
             print(f"{name}: {len(jobs)} jobs, {sum(j.config_hash not in done for j in jobs)} pending")
             continue
         if args.plot_only:
-            rows = summarise_experiment(experiment, out_dir)
-            write_summary(out_dir / "summary.csv", rows)
-            plot_experiment(experiment, rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
+            with hold_directory(out_dir, "results folder"):  # a sweep there would rewrite both files meanwhile
+                rows = summarise_experiment(experiment, out_dir)
+                write_summary(out_dir / "summary.csv", rows)
+                plot_experiment(experiment, rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
             print(f"{name}: wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
             continue
         report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)

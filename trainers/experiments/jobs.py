@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment, layout_of, train_config_class
-from trainers.experiments.store import fmt_x, history_rows, write_history
+from trainers.experiments.store import HISTORIES, fmt_x, history_rows, write_history
 from uav_marl import physics
 from uav_marl.actions import best_model_scale
 from uav_marl.baselines import BASELINES
@@ -158,7 +158,7 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
             _set_single_thread()
             policy, history = _train(job, env, out_dir / "runs" / job.stem)
             if history:
-                path = out_dir / "histories" / f"{job.stem}.csv.gz"
+                path = out_dir / HISTORIES / f"{job.stem}.csv.gz"
                 write_history(path, history)
                 row["history"] = str(path.relative_to(out_dir))
             layout = layout_of(job.method)

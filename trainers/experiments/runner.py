@@ -14,7 +14,7 @@ from typing import Any
 from trainers.experiments.jobs import Job, make_jobs, run_job
 from trainers.experiments.plots import plot_experiment
 from trainers.experiments.spec import REFERENCE_METHODS, Experiment
-from trainers.experiments.store import append_run, read_runs, write_summary
+from trainers.experiments.store import HISTORIES, append_run, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
 from trainers.rundir import hold_directory
 
@@ -33,7 +33,7 @@ def run_experiment(experiment: Experiment, out_root: str | Path = "results", job
     """
     out_dir = Path(out_root) / experiment.spec.name
     # One sweep per results folder: two would append every job twice (DirectoryInUse for the second).
-    with hold_directory(out_dir, "results folder"):
+    with hold_directory(out_dir, "results folder", folders=(HISTORIES,)):
         return _run_pending_jobs(experiment, out_dir, jobs, progress)
 
 
@@ -106,7 +106,7 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
                 source = sibling.parent / row["history"]
                 if not source.exists():
                     continue
-                target = out_dir / "histories" / source.name
+                target = out_dir / HISTORIES / source.name
                 target.parent.mkdir(parents=True, exist_ok=True)
                 target.write_bytes(source.read_bytes())
                 row["history"] = str(target.relative_to(out_dir))

@@ -31,6 +31,7 @@ INTEGER_RUN_FIELDS = ("seed", "train_episodes", "eval_episodes")
 NUMBER_RUN_FIELDS = ("x", "mission_time_s", "mission_time_std", "mission_time_ci95", "success_rate", "eta",
                      "quality", "energy_j", "wall_s")
 SUMMARY_FIELDS = ("experiment", "method", "x", "metric", "n", "mean", "std", "ci95", "ci_low", "ci_high")
+HISTORIES = "histories"  # the results folder's folder of per-episode training histories
 
 
 def history_rows(history: Any) -> list[dict[str, Any]]:
@@ -101,15 +102,23 @@ def _row_problem(row: dict[str | None, Any]) -> str | None:
         if not row[key]:
             return f"{key} is empty"
     for key in INTEGER_RUN_FIELDS + NUMBER_RUN_FIELDS:
-        text = row[key]
-        if text == "" and key != "seed":
-            continue
-        try:
-            value = int(text) if key in INTEGER_RUN_FIELDS else float(text)
-        except ValueError:
-            return f"{key} = {text!r} is not {'an integer' if key in INTEGER_RUN_FIELDS else 'a number'}"
-        if not math.isfinite(value):
-            return f"{key} = {text!r} is not finite"
+        problem = _number_cell_problem(key, row[key])
+        if problem is not None:
+            return problem
+    return None
+
+
+def _number_cell_problem(key: str, text: str) -> str | None:
+    """Why the cell ``text`` of an integer or number column does not parse, or None ("" is a missing
+    value, except for seed)."""
+    if text == "" and key != "seed":
+        return None
+    try:
+        value = int(text) if key in INTEGER_RUN_FIELDS else float(text)
+    except ValueError:
+        return f"{key} = {text!r} is not {'an integer' if key in INTEGER_RUN_FIELDS else 'a number'}"
+    if not math.isfinite(value):
+        return f"{key} = {text!r} is not finite"
     return None
 
 
@@ -141,12 +150,14 @@ def read_runs(path: Path) -> list[dict[str, str]]:
 
 
 def append_run(path: Path, row: dict[str, Any]) -> None:
-    """Append one job's row and fsync; ValueError (nothing written) for an infinite number."""
+    """Append one job's row and fsync. A number that read_runs would skip (inf of any type, a string
+    such as 'inf', 'nan' or 'abc') is a ValueError naming the column, and nothing is written; a float
+    NaN is written as a missing value."""
+    cells = {key: _fmt(row.get(key)) for key in RUN_FIELDS}
     for key in INTEGER_RUN_FIELDS + NUMBER_RUN_FIELDS:
-        value = row.get(key)
-        if isinstance(value, float) and math.isinf(value):  # NaN is written as a missing value
-            raise ValueError(f"{path}: {key} = {value} is not finite; the row of job {row.get('config_hash')} "
-                             f"is not written")
+        problem = _number_cell_problem(key, cells[key])
+        if problem is not None:
+            raise ValueError(f"{path}: {problem}; the row of job {row.get('config_hash')} is not written")
     new = not path.exists() or path.stat().st_size == 0
     if not new:
         with path.open("rb") as f:
@@ -155,10 +166,10 @@ def append_run(path: Path, row: dict[str, Any]) -> None:
                 with path.open("a") as g:
                     g.write("\n")
     with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=RUN_FIELDS, extrasaction="ignore")
+        writer = csv.DictWriter(f, fieldnames=RUN_FIELDS)
         if new:
             writer.writeheader()
-        writer.writerow({k: _fmt(row.get(k, "")) for k in RUN_FIELDS})
+        writer.writerow(cells)
         f.flush()
         os.fsync(f.fileno())
 
@@ -167,10 +178,15 @@ def fmt_x(x: float | None) -> str:
     return "" if x is None else f"{x:g}"
 
 
-def _fmt(value: Any) -> Any:
+def _fmt(value: Any) -> str:
+    """A CSV cell: a numpy scalar as its Python number (repr of np.float64 is 'np.float64(...)'), None and a
+    float NaN as a missing value, a float by repr (it reads back exactly)."""
+    value = _plain(value)
+    if value is None:
+        return ""
     if isinstance(value, float):
         return "" if math.isnan(value) else repr(value)
-    return value
+    return str(value)
 
 
 def write_summary(path: Path, rows: list[dict[str, Any]]) -> None:
