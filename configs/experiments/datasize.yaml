@@ -4,7 +4,7 @@ figure: Fig. 5b
 title: Mission time vs data size per user (N = 8, lambda = 0.5)
 kind: sweep
 sweep_field: data_bits
-sweep_values: [25, 50, 100, 150, 200]  # 100 Mb is Fig. 4's N = 8 point (its runs are reused)
+sweep_values: [25, 50, 100, 150, 200]  # 100 Mb is Fig. 4's N = 8 setting (its runs are reused while both specs give the same TrainConfig)
 sweep_scale: 1.0e+6  # display values in Mb, field in bits
 sweep_label: Data size per user (Mb)
 methods: [hybrid, ep, triple, hybrid_long, planner, greedy, hover, lower_bound]

@@ -5,7 +5,7 @@ figure: Fig. 5a
 title: Model scale, quality and energy vs lambda (N = 5, 100 Mb)
 kind: lambda
 sweep_field: quality_weight
-sweep_values: [0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0]  # 0.5 is Fig. 4's N = 5 point (reused)
+sweep_values: [0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0]  # 0.5 is Fig. 4's N = 5 setting (its runs are reused while both specs give the same TrainConfig)
 sweep_label: Importance factor lambda
 methods: [hybrid, hybrid_long, analytic]
 seeds: 5

@@ -87,9 +87,10 @@ def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress
 def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[str]:
     """Copy finished jobs with the same hash from the other experiments under the same root.
 
-    The settings overlap (Fig. 6's runs are Fig. 4's at N = 5; Fig. 5b's 100 Mb point is Fig. 4's
-    N = 8; Fig. 5a's lambda = 0.5 is Fig. 4's N = 5), and a job's hash covers everything that
-    determines its result, so a copy is exactly the row a re-run would give. Returns the hashes copied.
+    The settings overlap (Fig. 6's are Fig. 4's at N = 5; Fig. 5b's 100 Mb is Fig. 4's N = 8;
+    Fig. 5a's lambda = 0.5 is Fig. 4's N = 5), and where the specs' TrainConfigs agree too, the jobs
+    have the same hash. A hash covers everything that determines a job's result, so a copy is exactly
+    the row a re-run would give. Returns the hashes copied.
     """
     wanted = {job.config_hash: job for job in jobs if job.config_hash not in done
               and job.method not in REFERENCE_METHODS}
