@@ -106,7 +106,7 @@ def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:
     after = rows(tmp_path / "lambda" / "runs.csv")
     experiment = spec.load_experiment("lambda", quick=True)
     new_seed_jobs = [m for m in experiment.spec.methods if m not in spec.REFERENCE_METHODS]
-    assert len(after) == before + len(new_seed_jobs) * len(experiment.spec.sweep_values)
+    assert len(after) == before + sum(len(experiment.method_settings(m)) for m in new_seed_jobs)
 
 
 def test_spec_schema_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:

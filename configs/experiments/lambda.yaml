@@ -10,6 +10,7 @@ sweep_label: Importance factor lambda
 methods: [hybrid, hybrid_long, analytic]
 seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
+long_values: [0.2, 0.5, 0.8]  # hybrid_long (TrainConfig's default budget) at the interior optimum's two sides and the middle: the whole design's 2.5 h budget
 eval_episodes: 100
 env_config: default.yaml
 env:
@@ -20,8 +21,6 @@ env:
 train:
   num_envs: 32
   rollout_steps: 64
-  curriculum_data_fraction: 1.0  # as in results/: trained on the full data size throughout (the data curriculum, the default since, needs a rerun)
-  learning_rate: 0.0003  # as in results/: the Adam step size before 6e-4 became the default
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots
