@@ -163,7 +163,8 @@ def evaluate(policy: Policy, config: EnvConfig, layout: str = "hybrid", episodes
     policy_stats = EpisodeStats()
     reference_stats = {name: EpisodeStats() for name in references}
     differences = {name: RunningMoments() for name in references}
-    against_planner = {name: RunningMoments() for name in references if name != "planner" and "planner" in references}
+    against_planner = ({name: RunningMoments() for name in references if name != "planner"}
+                       if "planner" in references else {})
     bounds = RunningMoments()
     for start in range(0, episodes, chunk_episodes):
         size, chunk_seed = min(chunk_episodes, episodes - start), seed + start
@@ -178,10 +179,12 @@ def evaluate(policy: Policy, config: EnvConfig, layout: str = "hybrid", episodes
         for name, moments in against_planner.items():
             moments.add(reference_times[name] - reference_times["planner"])
         bounds.add(episode_lower_bounds_for(config, size, chunk_seed))
-    report: dict[str, Any] = {"policy": policy_stats.summary(),
-                              "references": {name: stats.summary() for name, stats in reference_stats.items()},
-                              "paired_difference_s": {}, "lower_bound_s": bounds.mean}
-    report["paired_difference_s"] = {name: mean_and_ci(moments) for name, moments in differences.items()}
+    report: dict[str, Any] = {
+        "policy": policy_stats.summary(),
+        "references": {name: stats.summary() for name, stats in reference_stats.items()},
+        "paired_difference_s": {name: mean_and_ci(moments) for name, moments in differences.items()},
+        "lower_bound_s": bounds.mean,
+    }
     if "planner" in references:
         report["ratio_to_planner"] = policy_stats.mission_time.mean / reference_stats["planner"].mission_time.mean
         report["reference_minus_planner_s"] = {name: mean_and_ci(moments) for name, moments in against_planner.items()}
