@@ -94,7 +94,7 @@ def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
     report = runner.run_experiment(datasize, tmp_path, progress=False)
     assert report["reused"] == 2 and report["ran"] == 0
     copied = rows(tmp_path / "datasize" / "runs.csv")
-    assert all(r["experiment"] == "datasize" for r in copied)
+    assert all(r["experiment"] == "datasize" and r["x"] == "100" for r in copied)  # Fig. 5b's x, not N = 8
     assert (tmp_path / "datasize" / next(r["history"] for r in copied if r["method"] == "hybrid")).exists()
 
 
@@ -184,6 +184,23 @@ def test_report_says_what_was_not_run(tmp_path: Path) -> None:
     claims = evaluate_claims(tmp_path)
     assert len(claims) >= 10 and all(c.verdict == "not run" for c in claims)
     assert text.count("**not run**") == len(claims) and "## Measured points" in text
+
+
+@pytest.mark.parametrize("damage", ["missing", "truncated"])
+def test_a_lost_history_is_one_error_line_naming_it(damage: str, tmp_path: Path, capsys) -> None:
+    base = ["training", "--quick", "--out", str(tmp_path), "--no-progress"]
+    assert cli.main(base) == 0
+    history = tmp_path / "training" / next(r["history"] for r in rows(tmp_path / "training" / "runs.csv")
+                                           if r["method"] == "hybrid")  # one that the report reads too
+    if damage == "missing":
+        history.unlink()
+    else:
+        history.write_bytes(history.read_bytes()[:40])
+    capsys.readouterr()
+    for argv in ([*base, "--plot-only"], ["report", "--quick", "--out", str(tmp_path)]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert str(history) in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 def test_episode_wall_times_take_the_update_that_counted_each_episode() -> None:

@@ -15,7 +15,7 @@ from trainers.experiments.jobs import make_jobs
 from trainers.experiments.plots import plot_experiment
 from trainers.experiments.runner import run_experiment
 from trainers.experiments.spec import EXPERIMENTS, load_experiment
-from trainers.experiments.store import RunsFileError, read_runs, write_summary
+from trainers.experiments.store import HistoryFileError, RunsFileError, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
 from trainers.rundir import DirectoryInUse, hold_directory
 from uav_marl.config import ConfigError
@@ -54,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
         return 130
-    except (RunsFileError, DirectoryInUse) as err:
+    except (RunsFileError, HistoryFileError, DirectoryInUse) as err:
         print(f"uav-marl experiment: {err}", file=sys.stderr)
         return 2
     finally:

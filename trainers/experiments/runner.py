@@ -14,7 +14,7 @@ from typing import Any
 from trainers.experiments.jobs import Job, make_jobs, run_job
 from trainers.experiments.plots import plot_experiment
 from trainers.experiments.spec import REFERENCE_METHODS, Experiment
-from trainers.experiments.store import HISTORIES, append_run, read_runs, write_summary
+from trainers.experiments.store import HISTORIES, append_run, fmt_x, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
 from trainers.rundir import hold_directory
 
@@ -102,7 +102,8 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
             job = wanted.get(row["config_hash"])
             if job is None or row["config_hash"] in copied:
                 continue
-            row = dict(row, experiment=job.experiment)
+            # The sibling's x is its own setting (N = 8 for Fig. 5b's 100 Mb): the row gets this job's.
+            row = dict(row, experiment=job.experiment, x=fmt_x(job.x))
             if row.get("history"):
                 source = sibling.parent / row["history"]
                 if not source.exists():

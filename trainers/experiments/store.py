@@ -71,14 +71,22 @@ def _open_text(path: Path, mode: str) -> Any:
     return gzip.open(path, mode + "t", newline="") if gz else path.open(mode, newline="")
 
 
+class HistoryFileError(ValueError):
+    """A training history that a runs.csv row names is missing, unreadable or lacks a column."""
+
+
 def history_columns(path: Path, columns: tuple[str, ...] = ("mission_time_s",)) -> dict[str, np.ndarray]:
     """Per-episode columns of a history CSV (.csv or .csv.gz), in episode order (float arrays).
-    ValueError naming the file if a column is missing."""
-    with _open_text(Path(path), "r") as f:
-        rows = list(csv.DictReader(f))
+    HistoryFileError naming the file if it is missing or damaged, or a column is missing."""
+    try:
+        with _open_text(Path(path), "r") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, EOFError) as err:  # gzip.BadGzipFile is an OSError
+        raise HistoryFileError(f"{path}: the training history a runs.csv row names cannot be read ({err}); "
+                               "restore it, or delete that row so that its job runs again") from err
     missing = [c for c in columns if not rows or c not in rows[0]]
     if missing:
-        raise ValueError(f"{path}: no {', '.join(missing)} column")
+        raise HistoryFileError(f"{path}: no {', '.join(missing)} column")
     if "episode" in rows[0]:
         rows.sort(key=lambda r: float(r["episode"]))
     return {c: np.array([float(r[c]) for r in rows]) for c in columns}
