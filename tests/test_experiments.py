@@ -82,20 +82,29 @@ def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
 
 
 def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
-    # Fig. 5b's 100 Mb point is Fig. 4's N = 8: with the same TrainConfig (these values on top of either
-    # spec's pins) the jobs have the same hashes, so the second experiment copies the first's runs.
-    same_train = {"curriculum_data_fraction": 1.0, "learning_rate": 3e-4, "model_scale_log_std_init": None}
-    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[8], seeds=1,
-                                 train=same_train)
-    datasize = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[100], seeds=1,
-                                    train=same_train)
+    # Fig. 5b's 100 Mb point is Fig. 4's N = 8 and both specs give the same TrainConfig: the jobs have
+    # the same hashes, so the second experiment copies the first's runs.
+    users = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[8], seeds=1)
+    datasize = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[100], seeds=1)
     assert {j.config_hash for j in jobs.make_jobs(users)} == {j.config_hash for j in jobs.make_jobs(datasize)}
     runner.run_experiment(users, tmp_path, progress=False)
     report = runner.run_experiment(datasize, tmp_path, progress=False)
     assert report["reused"] == 2 and report["ran"] == 0
     copied = rows(tmp_path / "datasize" / "runs.csv")
     assert all(r["experiment"] == "datasize" and r["x"] == "100" for r in copied)  # Fig. 5b's x, not N = 8
-    assert (tmp_path / "datasize" / next(r["history"] for r in copied if r["method"] == "hybrid")).exists()
+    history = next(r["history"] for r in copied if r["method"] == "hybrid")
+    assert (tmp_path / "datasize" / history).exists() and "_x100_" in history
+
+
+def test_the_packaged_specs_share_their_common_points_with_fig_4() -> None:
+    # Fig. 5b at 100 Mb, Fig. 5a at lambda = 0.5 and Fig. 6 are Fig. 4 jobs: the time budget counts on it.
+    users = {j.config_hash for j in jobs.make_jobs(spec.load_experiment("users"))}
+    datasize_100_mb = [j for j in jobs.make_jobs(spec.load_experiment("datasize")) if j.x == 100]
+    lambda_half = [j for j in jobs.make_jobs(spec.load_experiment("lambda")) if j.x == 0.5]
+    training = jobs.make_jobs(spec.load_experiment("training"))
+    for shared in (datasize_100_mb, lambda_half, training):
+        learners = {j.method for j in shared} - set(spec.REFERENCE_METHODS)
+        assert "hybrid_long" in learners and {j.config_hash for j in shared if j.method in learners} <= users
 
 
 def test_changed_setting_reruns_only_changed_jobs(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ sweep_label: Data size per user (Mb)
 methods: [hybrid, ep, triple, hybrid_long, planner, greedy, hover, lower_bound]
 seeds: 5
 train_episodes: 5000  # the paper's budget (Fig. 6)
-long_values: [100, 150, 200]  # hybrid_long (TrainConfig's default budget) where the data makes the task hard
+long_values: [100, 150, 200]  # hybrid_long (TrainConfig's default budget) where the data makes the task hard; 100 Mb is Fig. 4's N = 8 run
 eval_episodes: 100
 env_config: default.yaml
 env:
@@ -21,9 +21,6 @@ env:
 train:
   num_envs: 32
   rollout_steps: 64
-  curriculum_data_fraction: 1.0  # as in results/: trained on the full data size throughout (the data curriculum, the default since, needs a rerun)
-  learning_rate: 0.0003  # as in results/: the Adam step size before 6e-4 became the default
-  model_scale_log_std_init: null  # as in results/: the eta entries' log std started at log_std_init (-2.3, the default since, needs a rerun)
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots

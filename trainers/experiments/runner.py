@@ -102,13 +102,14 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
             job = wanted.get(row["config_hash"])
             if job is None or row["config_hash"] in copied:
                 continue
-            # The sibling's x is its own setting (N = 8 for Fig. 5b's 100 Mb): the row gets this job's.
+            # The sibling's x is its own setting (N = 8 for Fig. 5b's 100 Mb): the row gets this job's,
+            # and its history this job's file name.
             row = dict(row, experiment=job.experiment, x=fmt_x(job.x))
             if row.get("history"):
                 source = sibling.parent / row["history"]
                 if not source.exists():
                     continue
-                target = out_dir / HISTORIES / source.name
+                target = out_dir / HISTORIES / f"{job.stem}.csv.gz"
                 target.parent.mkdir(parents=True, exist_ok=True)
                 target.write_bytes(source.read_bytes())
                 row["history"] = str(target.relative_to(out_dir))
