@@ -94,6 +94,11 @@ class Job:
         x = "" if self.x is None else f"_x{self.x:g}"
         return f"{self.method}{x}_s{self.seed}_{self.config_hash[:8]}"
 
+    @property
+    def history(self) -> str:
+        """Where the job's training history lies, relative to its results folder (the runs.csv cell)."""
+        return f"{HISTORIES}/{self.stem}.csv.gz"
+
 
 def make_jobs(experiment: Experiment) -> list[Job]:
     """All jobs of an experiment, the expensive ones (learners, larger settings) first."""
@@ -158,9 +163,8 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
             _set_single_thread()
             policy, history = _train(job, env, out_dir / "runs" / job.stem)
             if history:
-                path = out_dir / HISTORIES / f"{job.stem}.csv.gz"
-                write_history(path, history)
-                row["history"] = str(path.relative_to(out_dir))
+                write_history(out_dir / job.history, history)
+                row["history"] = job.history
             layout = layout_of(job.method)
         else:
             policy, layout = BASELINES[job.method](job.seed), "hybrid"

@@ -109,10 +109,10 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
                 source = sibling.parent / row["history"]
                 if not source.exists():
                     continue
-                target = out_dir / HISTORIES / f"{job.stem}.csv.gz"
+                target = out_dir / job.history
                 target.parent.mkdir(parents=True, exist_ok=True)
                 target.write_bytes(source.read_bytes())
-                row["history"] = str(target.relative_to(out_dir))
+                row["history"] = job.history
             append_run(out_dir / "runs.csv", row)
             copied.add(row["config_hash"])
     return copied
