@@ -1,9 +1,10 @@
 """Training throughput and memory of the native trainer at the default configuration.
 
 Prints env steps per second of the whole loop (acting, simulator, updates, logging and
-checkpoints, as ``uav-marl train`` runs it), the same for acting + simulator alone, and the peak
-resident memory of the process (``resource.getrusage``; ``--tracemalloc`` adds the peak of Python
-allocations, which slows the run down). Aims: >= 5,000 env steps/s and < 1.5 GB.
+checkpoints, as ``uav-marl train`` runs it), the same for acting + simulator alone (every learner
+in the main process, whatever ``learner_workers``), and the peak resident memory of the process
+(``resource.getrusage``; ``--tracemalloc`` adds the peak of Python allocations, which slows the run
+down). Aims: >= 5,000 env steps/s and < 1.5 GB.
 
     python benchmarks/train_speed.py                      # hybrid, default TrainConfig, 60 updates
     python benchmarks/train_speed.py --layout triple --updates 30 --json
@@ -29,7 +30,8 @@ from uav_marl.vector import LAYOUTS, UAVSemComVector
 
 
 def rollout_only(train_config: TrainConfig, env_config: EnvConfig, slots: int) -> float:
-    """Env steps/s of acting + stepping the simulator (no updates): the collection part alone."""
+    """Env steps/s of acting + stepping the simulator (no updates): the collection part alone, every
+    learner in this process."""
     learners = build_learners(train_config, env_config)
     sim = UAVSemComVector(train_config.num_envs, train_config.layout, env_config)
     obs, _ = sim.reset(seed=derived_seeds(train_config.seed, len(learners))[0])

@@ -299,6 +299,15 @@ def test_options_added_since_schema_1_change_the_hash_only_when_used():
         assert used.config_hash != schema_1.config_hash, option
 
 
+def test_execution_options_do_not_change_the_hash():
+    job = next(j for j in jobs.make_jobs(spec.load_experiment("users")) if j.method == "hybrid")
+    fields = {f: getattr(job, f) for f in job.__dataclass_fields__}
+    assert set(jobs.EXECUTION_OPTIONS) <= set(job.train)
+    hashes = {jobs.Job(**{**fields, "train": {**job.train, "learner_workers": workers}}).config_hash
+              for workers in (0, 1, 3)}
+    assert hashes == {job.config_hash}
+
+
 def test_curriculum_options_hash_only_while_the_curriculum_is_on():
     job = next(j for j in jobs.make_jobs(spec.load_experiment("users")) if j.method == "hybrid")
     fields = {f: getattr(job, f) for f in job.__dataclass_fields__}

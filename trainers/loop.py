@@ -43,6 +43,7 @@ from trainers.checkpoint import (
 from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
+from trainers.parallel import LearnerGroup
 from trainers.ppo import PPOLearner
 from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
@@ -50,7 +51,8 @@ from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector, power_entries
 
 # Fields that may differ between a checkpoint and the run resuming it.
-RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every")
+#: learner_workers changes no number computed (trainers.parallel), so a run may resume with another.
+RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every", "learner_workers")
 #: Where a tanh-squashed power entry starts for initial_power 'max': tanh never reaches the top of
 #: [-1, 1], and tanh(3) = 0.995 is P_max to within 0.25%.
 SQUASHED_TOP = 3.0
@@ -306,6 +308,8 @@ class TrainingRun:
             out.mkdir(parents=True, exist_ok=True)
             write_run_config(out, cfg, env_config)
         self.tracker = EpisodeTracker(self.state, self.agents)
+        # Forked before the logger starts TensorBoard's writer thread: a fork copies only the calling thread.
+        self.group = LearnerGroup(self.learners, cfg.learner_workers, cfg.torch_threads)
         resumed_rows = (len(self.state.updates), self.state.episodes) if checkpoint is not None else None
         self.logger = RunLogger(out, self.agents, resumed_rows, self.state.global_step)
         self.started = time.perf_counter()
@@ -342,7 +346,7 @@ class TrainingRun:
             if data_bits != self.sim.config.data_bits:  # constant once the ramp is over
                 self.sim.set_data_bits(data_bits)
         for _ in range(cfg.rollout_steps):
-            actions = {a: self.learners[a].act(state.obs[a]) for a in self.agents}
+            actions = self.group.act(state.obs)
             remaining_before = self.sim.remaining_bits
             state.obs, rewards, terminated, truncated, info = self.sim.step(actions)
             final_obs = info.get("final_obs")
@@ -350,12 +354,9 @@ class TrainingRun:
             if cfg.potential_shaping > 0.0:
                 shaping = potential_shaping(remaining_before, info["remaining_bits"], info["done"],
                                             self.sim.config.data_bits, cfg.potential_shaping, cfg.gamma)
-            for a in self.agents:
-                learner = self.learners[a]
-                if getattr(learner, "utility_dims", 0):
-                    learner.observe_utility(info["utility_weight"], info["user_utility"])
-                learner.observe(rewards[a] + shaping, terminated, truncated,
-                                None if final_obs is None else final_obs[a])
+            self.group.observe((info["utility_weight"], info["user_utility"]),
+                               {a: (rewards[a] + shaping, terminated, truncated,
+                                    None if final_obs is None else final_obs[a]) for a in self.agents})
             self.tracker.add_rewards(rewards)
             state.global_step += cfg.num_envs
             if info["done"].any():
@@ -365,7 +366,7 @@ class TrainingRun:
     def update(self, finished: list[EpisodeRow], frac: float, started: float) -> dict[str, float]:
         """Every learner's update on its rollout (``frac``: the budget spent before it, for the
         learning-rate schedule), then the metrics.csv row (logged)."""
-        metrics = {a: self.learners[a].update(self.state.obs[a], frac) for a in self.agents}
+        metrics = self.group.update(self.state.obs, frac)
         self.state.update += 1
         steps_per_s = self.cfg.batch_size / max(time.perf_counter() - started, 1e-9)
         row = update_row(self.state, finished, self.agents, self.wall_time_s(), steps_per_s, metrics)
@@ -383,7 +384,7 @@ class TrainingRun:
         payload = {
             "format": FORMAT, "version": VERSION,
             "train_config": as_dict(self.cfg), "env_config": as_dict(self.env_config), "agents": list(self.agents),
-            "learners": {a: self.learners[a].state_dict() for a in self.agents},
+            "learners": self.group.state_dicts(),
             "loop": self.state.to_payload(self.wall_time_s()),
             "env": to_storable(self.sim.get_state()),
             "torch_rng": torch.get_rng_state(),
@@ -444,6 +445,7 @@ def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | N
     cfg = run.cfg
     bar = progress_bar(progress, cfg, run.state.episodes if cfg.episodes is not None else run.state.global_step)
     updates_this_call = 0
+    finished = False
     try:
         while run.budget_spent() < 1.0 and (stop_after_updates is None or updates_this_call < stop_after_updates):
             frac, started = run.budget_spent(), time.perf_counter()
@@ -455,9 +457,11 @@ def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | N
             if run.state.update % cfg.checkpoint_every == 0:
                 run.save()
         run.save()
+        finished = True
     finally:
         if bar is not None:
             bar.close()
+        run.group.close(sync=finished)
         run.logger.close()
     return run.result()
 

@@ -27,6 +27,22 @@ SIGTERM_EXIT_STATUS = 128 + signal.SIGTERM  # what a shell reports for a process
 # Directories this process holds, with how many nested holds: train() inside `uav-marl train`, which
 # holds the directory first, must not lock itself out (flock locks of two opens of one file conflict).
 _held: dict[Path, int] = {}
+# The lock file descriptors of the directories held, by directory.
+_lock_fds: dict[Path, int] = {}
+
+
+def _forget_locks_in_child() -> None:
+    """In a forked child (trainers.parallel's learner workers): close its copies of the lock files.
+    The parent keeps its locks (a flock lock lasts while any descriptor of the open file does), and a
+    child outliving a killed parent must not keep the directory locked."""
+    for fd in _lock_fds.values():
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _lock_fds.clear()
+    _held.clear()
+
+
+os.register_at_fork(after_in_child=_forget_locks_in_child)
 
 
 class DirectoryInUse(RuntimeError):
@@ -85,6 +101,7 @@ def hold_directory(directory: str | Path, what: str = "run directory",
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     _held[key] = 1
+    _lock_fds[key] = fd
     try:
         with _sigterm_unwinds():
             yield directory
@@ -92,7 +109,7 @@ def hold_directory(directory: str | Path, what: str = "run directory",
         for folder in (directory, *(directory / name for name in folders)):
             for leftover in folder.glob("*.tmp"):
                 leftover.unlink(missing_ok=True)
-        del _held[key]
+        del _held[key], _lock_fds[key]
         os.close(fd)
 
 

@@ -43,6 +43,8 @@ CURRICULUM_OPTIONS = ("curriculum_budget_fraction",)
 #: TrainConfig options that act only on a layout's power entries, left out of the hash of a layout
 #: without any (EP): they cannot change its result, so EP's stored jobs hold for every value.
 POWER_OPTIONS = ("initial_power",)
+#: TrainConfig options that change how a run is executed and nothing it computes, never hashed.
+EXECUTION_OPTIONS = ("learner_workers",)
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,7 +83,8 @@ class Job:
         return {key: value for key, value in self.train.items()
                 if not (key in ADDED_SINCE_SCHEMA_1 and value == ADDED_SINCE_SCHEMA_1[key])
                 and (has_powers or key not in POWER_OPTIONS)
-                and (has_curriculum or key not in CURRICULUM_OPTIONS)}
+                and (has_curriculum or key not in CURRICULUM_OPTIONS)
+                and key not in EXECUTION_OPTIONS}
 
     @property
     def label(self) -> str:
@@ -198,7 +201,8 @@ def _train(job: Job, env: EnvConfig, run_dir: Path) -> tuple[Any, list[dict[str,
     """Train one learner; returns its deterministic policy and its per-episode history."""
     from trainers.loop import train
 
-    config = from_mapping(train_config_class(), job.train)
+    # Jobs run side by side, one per core (_set_single_thread): no learner worker processes beside them.
+    config = from_mapping(train_config_class(), job.train).replace(learner_workers=0)
     # The run directory is named by the job's hash: an interrupted job resumes from its checkpoint.
     result = train(config, env, out_dir=run_dir, resume=True, progress=False)
     history = dict(result.history)

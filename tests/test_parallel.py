@@ -1,0 +1,135 @@
+"""Learners in worker processes (trainers.parallel): the same run, bit for bit; failures reach the main process."""
+
+from __future__ import annotations
+
+import csv
+import multiprocessing
+import os
+import signal
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from trainers.config import TrainConfig
+from trainers.loop import build_learners, train
+from trainers.parallel import LearnerGroup
+from trainers.ppo import PPOLearner
+from uav_marl.config import EnvConfig
+
+EASY = EnvConfig(ref_gain_db=-30.0)
+WALL_CLOCK_COLUMNS = ("wall_time_s", "steps_per_s")
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="learner workers run on Linux only")
+
+
+def tiny(**changes) -> TrainConfig:
+    values = dict(num_envs=4, rollout_steps=16, steps=4 * 64, episodes=None, hidden_sizes=(16,),
+                  update_epochs=2, num_minibatches=2, checkpoint_every=2)
+    values.update(changes)
+    return TrainConfig(**values)
+
+
+def rows_without_wall_clock(path):
+    rows = list(csv.reader(path.read_text().splitlines()))
+    keep = [i for i, name in enumerate(rows[0]) if name not in WALL_CLOCK_COLUMNS]
+    return [[row[i] for i in keep] for row in rows]
+
+
+def assert_same_tensors(a, b, where=""):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            assert_same_tensors(a[key], b[key], f"{where}/{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_tensors(x, y, f"{where}/{i}")
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
+@pytest.mark.parametrize("layout", ["hybrid", "triple", "ep"])
+def test_a_run_with_learner_workers_is_the_run_without(tmp_path, layout):
+    """Logs, every checkpoint tensor and the returned learners are identical; only the wall time differs."""
+    runs = {}
+    for workers in (0, 1, 2):
+        out = tmp_path / f"w{workers}"
+        result = train(tiny(layout=layout, learner_workers=workers), EASY, out_dir=out)
+        checkpoint = torch.load(out / "checkpoint.pt", weights_only=True)
+        for key in ("sha256", "train_config"):
+            checkpoint.pop(key)
+        checkpoint["loop"].pop("wall_time_s")
+        runs[workers] = (rows_without_wall_clock(out / "metrics.csv"), (out / "episodes.csv").read_text(),
+                         checkpoint, {a: learner.state_dict() for a, learner in result.learners.items()})
+        assert not multiprocessing.active_children()  # the workers have stopped
+    sequential = runs[0]
+    for workers in (1, 2):
+        metrics, episodes, checkpoint, learners = runs[workers]
+        assert metrics == sequential[0]
+        assert episodes == sequential[1]
+        assert_same_tensors(checkpoint, sequential[2], "checkpoint")
+        assert_same_tensors(learners, sequential[3], "learners")
+        assert_same_tensors(learners, checkpoint["learners"], "learners vs checkpoint")
+
+
+def test_a_run_resumed_with_other_learner_workers_is_the_uninterrupted_run(tmp_path):
+    whole = train(tiny(learner_workers=0), EASY, out_dir=tmp_path / "whole")
+    part = tmp_path / "part"
+    train(tiny(learner_workers=1), EASY, out_dir=part, stop_after_updates=2)
+    resumed = train(tiny(learner_workers=0), EASY, out_dir=part, resume=True)
+    assert_same_tensors({a: x.state_dict() for a, x in resumed.learners.items()},
+                        {a: x.state_dict() for a, x in whole.learners.items()})
+
+
+def test_the_first_agent_and_custom_learners_stay_in_the_main_process():
+    learners = build_learners(tiny(layout="triple"), EASY)
+    group = LearnerGroup(learners, workers=1)
+    try:
+        assert group.remote == {"continuous_agent": 0, "power_agent": 0}
+    finally:
+        group.close()
+
+    class Custom:  # any object with the Learner methods; not a PPOLearner, so it is not moved
+        pass
+
+    learners["continuous_agent"] = Custom()
+    group = LearnerGroup(learners, workers=2)
+    try:
+        assert group.remote == {"power_agent": 0}
+    finally:
+        group.close()
+    assert LearnerGroup(learners, workers=0).remote == {}
+
+
+def test_a_failure_in_a_worker_is_raised_in_the_main_process_with_its_traceback(monkeypatch):
+    original = PPOLearner.update
+
+    def failing_update(self, next_obs, progress=0.0):
+        if self.is_box:  # the continuous agent, which lives in the worker
+            raise ValueError("injected failure")
+        return original(self, next_obs, progress)
+
+    monkeypatch.setattr(PPOLearner, "update", failing_update)  # before the fork: the worker has it too
+    with pytest.raises(RuntimeError, match=r"update of continuous_agent:(.|\n)*ValueError: injected failure"):
+        train(tiny(learner_workers=1), EASY)
+    assert not multiprocessing.active_children()
+
+
+def test_a_worker_that_dies_is_reported_with_its_agent_and_exit_code():
+    learners = build_learners(tiny(), EASY)
+    group = LearnerGroup(learners, workers=1)
+    try:
+        worker = multiprocessing.active_children()[0]
+        os.kill(worker.pid, signal.SIGKILL)
+        worker.join()
+        obs = {agent: np.zeros((4, learner.obs_dim), np.float32)
+               for agent, learner in learners.items()}
+        with pytest.raises(RuntimeError, match=r"worker process of continuous_agent ended \(exit code -9\)"):
+            group.act(obs)
+    finally:
+        group.close(sync=False)
+    assert not multiprocessing.active_children()
