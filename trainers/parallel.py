@@ -26,6 +26,7 @@ import multiprocessing
 import pickle
 import signal
 import sys
+import time
 import traceback
 from collections.abc import Mapping
 from multiprocessing.connection import Connection
@@ -46,6 +47,8 @@ def observe_slot(learner: Learner, utility: tuple[np.ndarray, np.ndarray] | None
     learner.observe(*outcome)
 
 
+#: Seconds a process polls for the next message before it blocks (see _wait).
+SPIN_S = 0.002
 #: The requests a worker serves: name -> function of (learner, *args).
 REQUESTS = {"act": lambda learner, *args: learner.act(*args),
             "update": lambda learner, *args: learner.update(*args),
@@ -53,6 +56,15 @@ REQUESTS = {"act": lambda learner, *args: learner.act(*args),
             "observe_slot": observe_slot}
 #: The requests a worker answers; observe_slot gets no answer.
 ANSWERED = ("act", "update", "state_dict")
+
+
+def _wait(conn: Connection) -> None:
+    """Poll ``conn`` for up to SPIN_S before the blocking read. A process that blocks at once lets its
+    CPU idle, and on a virtual machine waking an idle CPU can take long and varied times; the
+    learners exchange a message every slot, a fraction of a millisecond apart."""
+    deadline = time.perf_counter() + SPIN_S
+    while not conn.poll() and time.perf_counter() < deadline:
+        pass
 
 
 def _serve(conn: Connection, learners: dict[str, Learner], torch_threads: int,
@@ -70,6 +82,7 @@ def _serve(conn: Connection, learners: dict[str, Learner], torch_threads: int,
     failure: str | None = None
     while True:
         try:
+            _wait(conn)
             message = conn.recv_bytes()
         except EOFError:
             return
@@ -128,7 +141,9 @@ class LearnerGroup:
 
     def _answer(self, agent: str) -> Any:
         try:
-            status, value = pickle.loads(self._conns[self.remote[agent]].recv_bytes())
+            conn = self._conns[self.remote[agent]]
+            _wait(conn)
+            status, value = pickle.loads(conn.recv_bytes())
         except (EOFError, OSError):
             self._worker_ended(agent)
         if status != "ok":
