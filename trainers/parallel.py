@@ -47,8 +47,10 @@ def observe_slot(learner: Learner, utility: tuple[np.ndarray, np.ndarray] | None
     learner.observe(*outcome)
 
 
-#: Seconds a process polls for the next message before it blocks (see _wait).
-SPIN_S = 0.002
+#: Seconds a process polls for the next message before it blocks (see _wait): long enough to cover a
+#: worker's wait while the main process finishes the first agent's update, the longest (hybrid: about
+#: 20 ms). Measured, hybrid, 4 alternating pairs: 17.0k env-steps/s (median) with 2 ms, 18.2k with 20 ms.
+SPIN_S = 0.02
 #: The requests a worker serves: name -> function of (learner, *args).
 REQUESTS = {"act": lambda learner, *args: learner.act(*args),
             "update": lambda learner, *args: learner.update(*args),
@@ -61,7 +63,9 @@ ANSWERED = ("act", "update", "state_dict")
 def _wait(conn: Connection) -> None:
     """Poll ``conn`` for up to SPIN_S before the blocking read. A process that blocks at once lets its
     CPU idle, and on a virtual machine waking an idle CPU can take long and varied times; the
-    learners exchange a message every slot, a fraction of a millisecond apart."""
+    learners exchange a message every slot, a fraction of a millisecond apart. The price is up to
+    SPIN_S of a busy core per wait, which a machine whose cores are all taken would feel: use
+    ``learner_workers: 0`` there."""
     deadline = time.perf_counter() + SPIN_S
     while not conn.poll() and time.perf_counter() < deadline:
         pass
