@@ -4,7 +4,7 @@ Prints env steps per second of the whole loop (acting, simulator, updates, loggi
 checkpoints, as ``uav-marl train`` runs it), the same for acting + simulator alone (every learner
 in the main process, whatever ``learner_workers``), and the peak resident memory of the process
 (``resource.getrusage``; ``--tracemalloc`` adds the peak of Python allocations, which slows the run
-down). Aims: >= 5,000 env steps/s and < 1.5 GB.
+down). Aims: >= 5,000 env steps/s and < 1.5 GB (the main process and a learner worker together).
 
     python benchmarks/train_speed.py                      # hybrid, default TrainConfig, 60 updates
     python benchmarks/train_speed.py --layout triple --updates 30 --json
@@ -73,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         wall = time.perf_counter() - start
     traced_peak = tracemalloc.get_traced_memory()[1] if args.tracemalloc else None
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    # The learner workers have ended with train(): the largest of their peaks (a fork shares the pages
+    # it has not written, so the two peaks overlap and their sum overstates the memory in use).
+    worker_rss_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     report = {
         "layout": args.layout, "num_envs": train_config.num_envs, "rollout_steps": train_config.rollout_steps,
         "updates": len(result.updates), "env_steps": result.global_step, "wall_s": round(wall, 2),
@@ -82,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         "mean_mission_time_s_last_100": float(np.mean(result.history["mission_time_s"][-100:]))
         if result.history["mission_time_s"].size else None,
         "peak_rss_mb": round(rss_kib / 1024, 1),
+        "peak_rss_worker_mb": round(worker_rss_kib / 1024, 1),
         "peak_python_alloc_mb": round(traced_peak / 2**20, 1) if traced_peak is not None else None,
         "torch_threads": train_config.torch_threads,
     }
@@ -91,10 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.layout}: {report['train_env_steps_per_s']} env steps/s training (updates included; "
               f"{report['updates']} updates of {train_config.batch_size} steps in {report['wall_s']} s), "
               f"{report['collect_env_steps_per_s']} env steps/s acting + simulator alone; "
-              f"peak RSS {report['peak_rss_mb']} MB"
+              f"peak RSS {report['peak_rss_mb']} MB (a learner worker's {report['peak_rss_worker_mb']} MB)"
               + (f", peak Python allocations {report['peak_python_alloc_mb']} MB" if traced_peak is not None else ""))
         ok_speed = report["train_env_steps_per_s"] >= 5000
-        ok_mem = report["peak_rss_mb"] < 1536
+        ok_mem = report["peak_rss_mb"] + report["peak_rss_worker_mb"] < 1536
         print(f"aims: >= 5000 env steps/s {'met' if ok_speed else 'NOT met'}; "
               f"< 1.5 GB {'met' if ok_mem else 'NOT met'}")
     return 0

@@ -6,7 +6,10 @@ import csv
 import multiprocessing
 import os
 import signal
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +19,9 @@ from trainers.config import TrainConfig
 from trainers.loop import build_learners, train
 from trainers.parallel import LearnerGroup
 from trainers.ppo import PPOLearner
+from trainers.rundir import lock_holder
 from uav_marl.config import EnvConfig
+from uav_marl.configs import CONFIG_DIR
 
 EASY = EnvConfig(ref_gain_db=-30.0)
 WALL_CLOCK_COLUMNS = ("wall_time_s", "steps_per_s")
@@ -133,3 +138,27 @@ def test_a_worker_that_dies_is_reported_with_its_agent_and_exit_code():
     finally:
         group.close(sync=False)
     assert not multiprocessing.active_children()
+
+
+def test_a_killed_training_process_leaves_no_worker_and_no_lock_behind(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "train", "--env-config",
+                             str(CONFIG_DIR / "easy.yaml"), "--set", "train.num_envs=4", "--set",
+                             "train.rollout_steps=8", "--set", "train.checkpoint_every=1", "--steps", "10000000",
+                             "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (out / "checkpoint.pt").exists():
+            time.sleep(0.05)
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        assert len(children) == 1  # the continuous agent's learner worker
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert lock_holder(out) is None  # at once: the worker closed its copy of the lock file when forked
+    worker = Path(f"/proc/{children[0]}")
+    deadline = time.monotonic() + 10
+    while worker.exists() and "Z" not in (worker / "stat").read_text().split()[2] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not worker.exists() or (worker / "stat").read_text().split()[2] == "Z", "the worker outlived its trainer"
