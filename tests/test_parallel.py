@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import multiprocessing
 import os
@@ -15,6 +16,8 @@ import numpy as np
 import pytest
 import torch
 
+from trainers import loop
+from trainers.checkpoint import save_checkpoint
 from trainers.config import TrainConfig
 from trainers.loop import build_learners, train
 from trainers.parallel import LearnerGroup
@@ -57,37 +60,98 @@ def assert_same_tensors(a, b, where=""):
         assert a == b, where
 
 
-@pytest.mark.parametrize("layout", ["hybrid", "triple", "ep"])
-def test_a_run_with_learner_workers_is_the_run_without(tmp_path, layout):
-    """Logs, every checkpoint tensor and the returned learners are identical; only the wall time differs."""
-    runs = {}
-    for workers in (0, 1, 2):
-        out = tmp_path / f"w{workers}"
-        result = train(tiny(layout=layout, learner_workers=workers), EASY, out_dir=out)
-        checkpoint = torch.load(out / "checkpoint.pt", weights_only=True)
-        for key in ("sha256", "train_config"):
-            checkpoint.pop(key)
-        checkpoint["loop"].pop("wall_time_s")
-        runs[workers] = (rows_without_wall_clock(out / "metrics.csv"), (out / "episodes.csv").read_text(),
-                         checkpoint, {a: learner.state_dict() for a, learner in result.learners.items()})
-        assert not multiprocessing.active_children()  # the workers have stopped
-    sequential = runs[0]
-    for workers in (1, 2):
-        metrics, episodes, checkpoint, learners = runs[workers]
-        assert metrics == sequential[0]
-        assert episodes == sequential[1]
-        assert_same_tensors(checkpoint, sequential[2], "checkpoint")
-        assert_same_tensors(learners, sequential[3], "learners")
-        assert_same_tensors(learners, checkpoint["learners"], "learners vs checkpoint")
+class RecordingGroup(LearnerGroup):
+    """A LearnerGroup that records which agents it put in workers."""
+    remotes: list[dict[str, int]] = []
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        RecordingGroup.remotes.append(dict(self.remote))
 
 
-def test_a_run_resumed_with_other_learner_workers_is_the_uninterrupted_run(tmp_path):
+def run_recorded(monkeypatch, out, config):
+    """train() with every checkpoint payload kept (without what differs between any two runs: the wall
+    time, the digest over it, and the train_config with its learner_workers)."""
+    saved = []
+
+    def keep(payload, path):
+        saved.append(copy.deepcopy(payload))  # a main-process learner's state_dict holds its live tensors
+        save_checkpoint(payload, path)
+
+    monkeypatch.setattr(loop, "save_checkpoint", keep)
+    monkeypatch.setattr(loop, "LearnerGroup", RecordingGroup)
+    RecordingGroup.remotes = []
+    result = train(config, EASY, out_dir=out)
+    for payload in saved:
+        payload.pop("train_config")
+        payload["loop"] = {k: v for k, v in payload["loop"].items() if k != "wall_time_s"}
+    return (rows_without_wall_clock(out / "metrics.csv"), (out / "episodes.csv").read_text(), saved,
+            {a: learner.state_dict() for a, learner in result.learners.items()}), RecordingGroup.remotes
+
+
+@pytest.mark.parametrize(("layout", "options", "workers", "expected_remote"), [
+    ("hybrid", {}, 1, {"continuous_agent": 0}),
+    ("triple", {}, 1, {"continuous_agent": 0, "power_agent": 0}),
+    ("triple", {}, 2, {"continuous_agent": 0, "power_agent": 1}),
+    ("ep", {}, 1, {"continuous_agent": 0}),
+    ("hybrid", {"normalize_obs": True, "bootstrap_truncation": True, "potential_shaping": 5.0}, 1,
+     {"continuous_agent": 0}),
+])
+def test_a_run_with_learner_workers_is_the_run_without(tmp_path, monkeypatch, layout, options, workers,
+                                                        expected_remote):
+    """Logs, every checkpoint written and the returned learners are identical; only the wall time differs."""
+    sequential, remotes = run_recorded(monkeypatch, tmp_path / "w0", tiny(layout=layout, learner_workers=0, **options))
+    assert remotes == [{}]
+    parallel, remotes = run_recorded(monkeypatch, tmp_path / "w", tiny(layout=layout, learner_workers=workers,
+                                                                        **options))
+    assert remotes == [expected_remote]  # the learners did live in workers
+    assert not multiprocessing.active_children()  # and the workers have stopped
+    metrics, episodes, checkpoints, learners = parallel
+    assert metrics == sequential[0]
+    assert episodes == sequential[1]
+    assert len(checkpoints) == len(sequential[2]) == 3  # updates 2, 4 and the end
+    assert_same_tensors(checkpoints, sequential[2], "checkpoints")
+    assert_same_tensors(learners, sequential[3], "learners")
+    assert_same_tensors(learners, checkpoints[-1]["learners"], "learners vs checkpoint")
+
+
+@pytest.mark.parametrize(("before", "after"), [(1, 0), (0, 1), (1, 1)])
+def test_a_run_resumed_with_other_learner_workers_is_the_uninterrupted_run(tmp_path, before, after):
     whole = train(tiny(learner_workers=0), EASY, out_dir=tmp_path / "whole")
     part = tmp_path / "part"
-    train(tiny(learner_workers=1), EASY, out_dir=part, stop_after_updates=2)
-    resumed = train(tiny(learner_workers=0), EASY, out_dir=part, resume=True)
+    train(tiny(learner_workers=before), EASY, out_dir=part, stop_after_updates=2)
+    resumed = train(tiny(learner_workers=after), EASY, out_dir=part, resume=True)
     assert_same_tensors({a: x.state_dict() for a, x in resumed.learners.items()},
                         {a: x.state_dict() for a, x in whole.learners.items()})
+
+
+def test_more_than_one_torch_thread_keeps_every_learner_in_the_main_process():
+    """torch's OpenMP pool does not survive a fork: a worker on two threads would hang."""
+    learners = build_learners(tiny(), EASY)
+    assert LearnerGroup(learners, workers=1, torch_threads=2).remote == {}
+    code = ("from trainers.config import TrainConfig; from trainers.loop import train; "
+            "from uav_marl.config import EnvConfig; "
+            "train(TrainConfig(num_envs=8, rollout_steps=8, steps=256, episodes=None, torch_threads=2), "
+            "EnvConfig(ref_gain_db=-30.0))")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+
+
+def test_large_requests_to_a_worker_with_two_agents_do_not_deadlock():
+    """Each worker gets one message per call and sends one answer: requests and answers larger than
+    the pipe's buffer cannot wait on each other (Triple PPO's two agents in one worker, 2048 copies)."""
+    env = EASY.replace(num_users=32)
+    learners = build_learners(tiny(layout="triple", num_envs=2048), env)
+    group = LearnerGroup(learners, workers=1)
+    previous = signal.signal(signal.SIGALRM, lambda *_: pytest.fail("deadlock: act did not return in 60 s"))
+    signal.alarm(60)
+    try:
+        obs = {agent: np.zeros((2048, learner.obs_dim), np.float32) for agent, learner in learners.items()}
+        actions = group.act(obs)
+        assert {agent: a.shape[0] for agent, a in actions.items()} == dict.fromkeys(learners, 2048)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+        group.close(sync=False)
 
 
 def test_the_first_agent_and_custom_learners_stay_in_the_main_process():
@@ -107,7 +171,6 @@ def test_the_first_agent_and_custom_learners_stay_in_the_main_process():
         assert group.remote == {"power_agent": 0}
     finally:
         group.close()
-    assert LearnerGroup(learners, workers=0).remote == {}
 
 
 def test_a_failure_in_a_worker_is_raised_in_the_main_process_with_its_traceback(monkeypatch):
@@ -120,6 +183,20 @@ def test_a_failure_in_a_worker_is_raised_in_the_main_process_with_its_traceback(
 
     monkeypatch.setattr(PPOLearner, "update", failing_update)  # before the fork: the worker has it too
     with pytest.raises(RuntimeError, match=r"update of continuous_agent:(.|\n)*ValueError: injected failure"):
+        train(tiny(learner_workers=1), EASY)
+    assert not multiprocessing.active_children()
+
+
+def test_a_failure_in_the_main_processs_own_learner_stops_the_workers(monkeypatch):
+    original = PPOLearner.update
+
+    def failing_update(self, next_obs, progress=0.0):
+        if not self.is_box:  # the channel agent, updated in the main process while the worker updates
+            raise ValueError("injected failure")
+        return original(self, next_obs, progress)
+
+    monkeypatch.setattr(PPOLearner, "update", failing_update)
+    with pytest.raises(ValueError, match="injected failure"):
         train(tiny(learner_workers=1), EASY)
     assert not multiprocessing.active_children()
 
@@ -153,10 +230,13 @@ def test_a_killed_training_process_leaves_no_worker_and_no_lock_behind(tmp_path)
             time.sleep(0.05)
         children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
         assert len(children) == 1  # the continuous agent's learner worker
+        # Stopped, the worker can neither read the end of its pipe nor close anything itself: it ends only
+        # by the death signal it asked for (and had let go of the lock file when forked).
+        os.kill(int(children[0]), signal.SIGSTOP)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait(timeout=30)
-    assert lock_holder(out) is None  # at once: the worker closed its copy of the lock file when forked
+    assert lock_holder(out) is None
     worker = Path(f"/proc/{children[0]}")
     deadline = time.monotonic() + 10
     while worker.exists() and "Z" not in (worker / "stat").read_text().split()[2] and time.monotonic() < deadline:

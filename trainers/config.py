@@ -141,8 +141,8 @@ class TrainConfig:
     torch_threads: int = _spec(1, "torch intra-op threads (small MLPs: 1 is fastest on 2 cores)", low=1, high=256)
     learner_workers: int = _spec(1, "worker processes that hold the learners of all agents but the first, which act "
                                  "and learn there while the main process does the first agent's (0: all in the "
-                                 "main process); the numbers are the same either way, only the wall time differs",
-                                 low=0, high=64)
+                                 "main process; Linux with torch_threads 1 only, else 0); the numbers are the "
+                                 "same either way, only the wall time differs", low=0, high=64)
 
     def __post_init__(self) -> None:
         validate(self)

@@ -311,7 +311,11 @@ class TrainingRun:
         # Forked before the logger starts TensorBoard's writer thread: a fork copies only the calling thread.
         self.group = LearnerGroup(self.learners, cfg.learner_workers, cfg.torch_threads)
         resumed_rows = (len(self.state.updates), self.state.episodes) if checkpoint is not None else None
-        self.logger = RunLogger(out, self.agents, resumed_rows, self.state.global_step)
+        try:
+            self.logger = RunLogger(out, self.agents, resumed_rows, self.state.global_step)
+        except BaseException:
+            self.group.close(sync=False)
+            raise
         self.started = time.perf_counter()
         self.start_step = self.state.global_step
 
@@ -443,10 +447,11 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
 def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | None) -> TrainResult:
     """Updates until the budget is spent (or ``stop_after_updates`` in this call), checkpointing as configured."""
     cfg = run.cfg
-    bar = progress_bar(progress, cfg, run.state.episodes if cfg.episodes is not None else run.state.global_step)
+    bar = None
     updates_this_call = 0
     finished = False
     try:
+        bar = progress_bar(progress, cfg, run.state.episodes if cfg.episodes is not None else run.state.global_step)
         while run.budget_spent() < 1.0 and (stop_after_updates is None or updates_this_call < stop_after_updates):
             frac, started = run.budget_spent(), time.perf_counter()
             row = run.update(run.rollout(), frac, started)
@@ -459,10 +464,12 @@ def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | N
         run.save()
         finished = True
     finally:
-        if bar is not None:
-            bar.close()
-        run.group.close(sync=finished)
-        run.logger.close()
+        try:
+            if bar is not None:
+                bar.close()
+            run.group.close(sync=finished)  # the final save has synced the learners where there is a run directory
+        finally:
+            run.logger.close()
     return run.result()
 
 

@@ -3,10 +3,10 @@
 The learners of a layout are independent (each has its own networks, optimiser, generator, rollout
 and observation statistics), so what one computes never depends on another's timing. The rollout
 loop asks every agent for its action and every agent for its update; :class:`LearnerGroup` sends
-the requests of the agents that live in a worker first, does the main process's own agent in the
-meantime, then collects the answers. Python threads would not do: torch's small-tensor ops spend
-much of their time in Python with the GIL held, and two threads updating the hybrid layout's two
-learners took as long as one after the other.
+each worker one message with the requests of its agents, does the main process's own agent in the
+meantime, then reads each worker's one answer. Python threads would not do: torch's small-tensor
+ops spend much of their time in Python with the GIL held, and two threads updating the hybrid
+layout's two learners took as long as one after the other.
 
 A worker's learners are copies of the main process's, made by ``fork`` when the run starts (after
 a checkpoint is restored); from then on the worker's copy is the one that acts, observes and
@@ -16,21 +16,27 @@ bit (``tests/test_parallel.py`` compares whole runs with ``learner_workers`` 0, 
 
 Messages are pickled: the pipe joins two processes of one run, so nothing foreign is ever
 unpickled. Workers are started with ``fork``, so on Linux only (macOS's system libraries do not
-survive a fork, and Windows has none); elsewhere, and for learners that are not
-:class:`~trainers.ppo.PPOLearner` (``train(learners=...)``), every learner stays in the main process.
+survive a fork, and Windows has none), and only with ``torch_threads`` 1: torch's OpenMP thread
+pool does not survive a fork either, and a child that runs torch ops on more than one thread after
+its parent has hangs. Otherwise every learner stays in the main process, as do learners that are
+not :class:`~trainers.ppo.PPOLearner` (``train(learners=...)``). A fork copies only the calling
+thread; the run forks before its logger starts TensorBoard's writer thread, and the worker touches
+nothing another thread of the caller may hold.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import multiprocessing
 import pickle
 import signal
 import sys
 import time
 import traceback
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -47,17 +53,20 @@ def observe_slot(learner: Learner, utility: tuple[np.ndarray, np.ndarray] | None
     learner.observe(*outcome)
 
 
+#: The requests a worker serves: name -> (function of (learner, *args), whether the main process waits
+#: for its answer). observe_slot is not answered: a failure in it is reported with the next answer.
+REQUESTS: dict[str, tuple[Callable[..., Any], bool]] = {
+    "act": (lambda learner, *args: learner.act(*args), True),
+    "update": (lambda learner, *args: learner.update(*args), True),
+    "state_dict": (lambda learner: learner.state_dict(), True),
+    "observe_slot": (observe_slot, False),
+}
 #: Seconds a process polls for the next message before it blocks (see _wait): long enough to cover a
-#: worker's wait while the main process finishes the first agent's update, the longest (hybrid: about
-#: 20 ms). Measured, hybrid, 4 alternating pairs: 17.0k env-steps/s (median) with 2 ms, 18.2k with 20 ms.
+#: worker's wait for the next slot while the main process finishes the first agent's longer update
+#: (hybrid: the channel agent's update takes about 20 ms more than the continuous agent's). Measured,
+#: hybrid, 4 alternating pairs: 17.0k env-steps/s (median) with 2 ms, 18.2k with 20 ms.
 SPIN_S = 0.02
-#: The requests a worker serves: name -> function of (learner, *args).
-REQUESTS = {"act": lambda learner, *args: learner.act(*args),
-            "update": lambda learner, *args: learner.update(*args),
-            "state_dict": lambda learner: learner.state_dict(),
-            "observe_slot": observe_slot}
-#: The requests a worker answers; observe_slot gets no answer.
-ANSWERED = ("act", "update", "state_dict")
+_PR_SET_PDEATHSIG = 1  # from linux/prctl.h
 
 
 def _wait(conn: Connection) -> None:
@@ -71,18 +80,24 @@ def _wait(conn: Connection) -> None:
         pass
 
 
-def _serve(conn: Connection, learners: dict[str, Learner], torch_threads: int,
-           main_ends: list[Connection]) -> None:
-    """A worker's loop: (request, agent, args) in, ("ok", value) or ("error", traceback) out for the
-    requests in ANSWERED. A failure in an unanswered request is reported at the next answered one.
-    Empty bytes or a closed pipe end it; Ctrl-C and SIGTERM are the main process's to handle.
-    ``main_ends`` are the main process's ends of the pipes, which the fork copied: closed here, so that
-    a main process that dies closes its pipe for good and the worker reads the end of it."""
+def _die_with_parent() -> None:
+    """Ask Linux to kill this process when its parent dies, whatever it is doing then."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _serve(conn: Connection, learners: dict[str, Learner], main_ends: list[Connection]) -> None:
+    """A worker's loop: a list of (request, agent, args) in; if any of them is answered, the list of
+    their ("ok", value) or ("error", traceback) out, in order. A failure ends the worker's work: every
+    later answer is that error. Empty bytes or a closed pipe end the loop; Ctrl-C and SIGTERM are the
+    main process's to handle. ``main_ends`` are the main process's ends of the pipes, which the fork
+    copied: closed here, so that the main process's end of this pipe closes with it."""
+    _die_with_parent()
     for end in main_ends:
         end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    torch.set_num_threads(torch_threads)
+    torch.set_num_threads(1)  # as the group forks only then (a parent may have used more before)
     failure: str | None = None
     while True:
         try:
@@ -92,17 +107,20 @@ def _serve(conn: Connection, learners: dict[str, Learner], torch_threads: int,
             return
         if not message:
             return
-        request, agent, args = pickle.loads(message)
-        value = None
-        if failure is None:
+        answers = []
+        for request, agent, args in pickle.loads(message):
+            function, answered = REQUESTS[request]
+            value = None
+            if failure is None:
+                try:
+                    value = function(learners[agent], *args)
+                except Exception:  # noqa: BLE001 -- every failure goes back to the main process, which raises it
+                    failure = f"{request} of {agent}:\n{traceback.format_exc()}"
+            if answered:
+                answers.append(("ok", value) if failure is None else ("error", failure))
+        if answers:
             try:
-                value = REQUESTS[request](learners[agent], *args)
-            except Exception:  # noqa: BLE001 -- every failure goes back to the main process, which raises it
-                failure = f"{request} of {agent}:\n{traceback.format_exc()}"
-        if request in ANSWERED:
-            answer = ("ok", value) if failure is None else ("error", failure)
-            try:
-                conn.send_bytes(pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL))
+                conn.send_bytes(pickle.dumps(answers, protocol=pickle.HIGHEST_PROTOCOL))
             except OSError:  # the main process has closed the pipe: it no longer waits for this answer
                 return
 
@@ -110,87 +128,92 @@ def _serve(conn: Connection, learners: dict[str, Learner], torch_threads: int,
 class LearnerGroup:
     """The learners of one run, the first agent's in the main process and the others' dealt in turn
     to ``workers`` worker processes (with one worker and the hybrid layout: the channel agent here,
-    the continuous agent there). ``workers`` 0 keeps every learner here. Call :meth:`close` when the
-    run ends: it brings the main process's learners up to date and stops the workers."""
+    the continuous agent there; with Triple PPO both others in the one worker). ``workers`` 0 keeps
+    every learner here, and so do ``torch_threads`` above 1 and systems other than Linux (see the
+    module's docstring). Call :meth:`close` when the run ends: it brings the main process's learners
+    up to date and stops the workers."""
 
     def __init__(self, learners: Mapping[str, Learner], workers: int, torch_threads: int = 1) -> None:
         self.learners = dict(learners)
-        agents = list(self.learners)
-        movable = [a for a in agents[1:] if isinstance(self.learners[a], PPOLearner)]
-        if not sys.platform.startswith("linux"):
+        movable = [a for a in list(self.learners)[1:] if isinstance(self.learners[a], PPOLearner)]
+        if not sys.platform.startswith("linux") or torch_threads != 1:
             movable = []
         workers = min(workers, len(movable))
         self.remote: dict[str, int] = {agent: i % workers for i, agent in enumerate(movable)} if workers else {}
         self._processes: list[multiprocessing.process.BaseProcess] = []
         self._conns: list[Connection] = []
+        self._synced = True  # the main process's copies hold the workers' learners' state
         context = multiprocessing.get_context("fork") if workers else None
         for index in range(workers):
             theirs = {agent: self.learners[agent] for agent, w in self.remote.items() if w == index}
             parent_end, child_end = context.Pipe()
-            process = context.Process(target=_serve, args=(child_end, theirs, torch_threads,
-                                                           [*self._conns, parent_end]),
+            process = context.Process(target=_serve, args=(child_end, theirs, [*self._conns, parent_end]),
                                       name=f"uav-marl-learner-{index}", daemon=True)
             process.start()
             child_end.close()
             self._processes.append(process)
             self._conns.append(parent_end)
 
-    # Requests ----------------------------------------------------------------------------------
-    def _send(self, request: str, agent: str, *args: Any) -> None:
-        message = pickle.dumps((request, agent, args), protocol=pickle.HIGHEST_PROTOCOL)
-        try:
-            self._conns[self.remote[agent]].send_bytes(message)
-        except OSError:  # BrokenPipeError: the worker has gone
-            self._worker_ended(agent)
+    # Messages ----------------------------------------------------------------------------------
+    def _send(self, requests: Mapping[str, tuple]) -> None:
+        """One message per worker with its agents' (request name, *args), in agent order."""
+        by_worker: dict[int, list] = {}
+        for agent, (request, *args) in requests.items():
+            by_worker.setdefault(self.remote[agent], []).append((request, agent, tuple(args)))
+        for index, batch in by_worker.items():
+            try:
+                self._conns[index].send_bytes(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+            except OSError:  # BrokenPipeError: the worker has gone
+                self._raise_worker_ended(index)
+        self._synced = False
 
-    def _answer(self, agent: str) -> Any:
-        try:
-            conn = self._conns[self.remote[agent]]
-            _wait(conn)
-            status, value = pickle.loads(conn.recv_bytes())
-        except (EOFError, OSError):
-            self._worker_ended(agent)
-        if status != "ok":
-            raise RuntimeError(f"a learner failed in its worker process: {value}")
-        return value
+    def _answers(self, agents: list[str]) -> dict[str, Any]:
+        """The answers of the workers holding ``agents`` to the answered requests last sent them."""
+        values: dict[str, Any] = {}
+        for index in sorted({self.remote[agent] for agent in agents}):
+            conn = self._conns[index]
+            try:
+                _wait(conn)
+                answers = pickle.loads(conn.recv_bytes())
+            except (EOFError, OSError):
+                self._raise_worker_ended(index)
+            for agent, (status, value) in zip([a for a in agents if self.remote[a] == index], answers, strict=True):
+                if status != "ok":
+                    raise RuntimeError(f"a learner failed in its worker process: {value}")
+                values[agent] = value
+        return values
 
-    def _worker_ended(self, agent: str) -> None:
-        process = self._processes[self.remote[agent]]
+    def _raise_worker_ended(self, index: int) -> NoReturn:
+        process = self._processes[index]
         process.join(timeout=1.0)
-        raise RuntimeError(f"the worker process of {agent} ended (exit code {process.exitcode})") from None
+        agents = [agent for agent, w in self.remote.items() if w == index]
+        raise RuntimeError(f"the worker process of {', '.join(agents)} ended (exit code {process.exitcode})") from None
 
     def _all(self, request: str, args: Mapping[str, tuple]) -> dict[str, Any]:
-        """``request(*args[agent])`` of every agent: the workers' first, then the main process's own,
-        then the workers' answers (a worker answers in the order it was asked)."""
-        for agent in self.remote:
-            self._send(request, agent, *args[agent])
-        local = {agent: REQUESTS[request](learner, *args[agent])
+        """``request(*args[agent])`` of every agent: the workers' sent first, then the main process's
+        own done, then the workers' answers read (nothing for an unanswered request)."""
+        function, answered = REQUESTS[request]
+        self._send({agent: (request, *args[agent]) for agent in self.remote})
+        local = {agent: function(learner, *args[agent])
                  for agent, learner in self.learners.items() if agent not in self.remote}
-        answers = {agent: self._answer(agent) for agent in self.remote}
-        return {agent: local[agent] if agent in local else answers[agent] for agent in self.learners}
+        remote = self._answers(list(self.remote)) if answered else dict.fromkeys(self.remote)
+        return {agent: local[agent] if agent in local else remote[agent] for agent in self.learners}
 
-    # The Learner interface, per agent or for all of them ---------------------------------------
+    # The Learner interface, for every agent at once ----------------------------------------------
     def act(self, obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Every agent's ``act(obs[agent])``."""
         return self._all("act", {agent: (obs[agent],) for agent in self.learners})
-
-    def update(self, next_obs: Mapping[str, np.ndarray], progress: float) -> dict[str, dict[str, float]]:
-        """Every agent's ``update(next_obs[agent], progress)``: the metrics by agent."""
-        return self._all("update", {agent: (next_obs[agent], progress) for agent in self.learners})
 
     def observe(self, utility: tuple[np.ndarray, np.ndarray], outcomes: Mapping[str, tuple]) -> None:
         """Every agent's :func:`observe_slot`: ``utility`` is (utility_weight, user_utility), given to the
         learners with ``utility_dims``; ``outcomes[agent]`` the arguments of its ``observe``. The
         workers' requests go first, so that they have done before the next :meth:`act` arrives."""
-        def request(agent: str) -> tuple:
-            takes_utility = getattr(self.learners[agent], "utility_dims", 0)
-            return (utility if takes_utility else None, *outcomes[agent])
+        self._all("observe_slot", {agent: (utility if getattr(learner, "utility_dims", 0) else None,
+                                           *outcomes[agent]) for agent, learner in self.learners.items()})
 
-        for agent in self.remote:
-            self._send("observe_slot", agent, *request(agent))
-        for agent, learner in self.learners.items():
-            if agent not in self.remote:
-                observe_slot(learner, *request(agent))
+    def update(self, next_obs: Mapping[str, np.ndarray], progress: float) -> dict[str, dict[str, float]]:
+        """Every agent's ``update(next_obs[agent], progress)``: the metrics by agent."""
+        return self._all("update", {agent: (next_obs[agent], progress) for agent in self.learners})
 
     def state_dicts(self) -> dict[str, dict[str, Any]]:
         """Every learner's state_dict (between updates), the workers' learners loaded into the main
@@ -198,24 +221,24 @@ class LearnerGroup:
         states = self._all("state_dict", {agent: () for agent in self.learners})
         for agent in self.remote:
             self.learners[agent].load_state_dict(states[agent])
+        self._synced = True
         return states
 
     def close(self, sync: bool = True) -> None:
-        """Stop the workers; with ``sync``, first load their learners' state into the main process's."""
-        if sync:
-            for agent in self.remote:
-                self._send("state_dict", agent)
-            for agent in self.remote:
-                self.learners[agent].load_state_dict(self._answer(agent))
-        for conn in self._conns:
-            try:
-                conn.send_bytes(b"")
-            except OSError:  # the worker has gone already
-                pass
-            conn.close()
-        for process in self._processes:
-            process.join(timeout=5.0)
-            if process.is_alive():
-                process.terminate()
-                process.join()
-        self._processes, self._conns, self.remote = [], [], {}
+        """Stop the workers; with ``sync``, first load their learners' state into the main process's
+        copies (unless nothing has changed since the last :meth:`state_dicts`). The workers stop even
+        if that fails."""
+        try:
+            if sync and self.remote and not self._synced:
+                self.state_dicts()
+        finally:
+            for conn in self._conns:
+                with contextlib.suppress(OSError):  # the worker has gone already
+                    conn.send_bytes(b"")
+                conn.close()
+            for process in self._processes:
+                process.join(timeout=5.0)
+                if process.is_alive():
+                    process.terminate()
+                    process.join()
+            self._processes, self._conns, self.remote = [], [], {}

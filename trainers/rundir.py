@@ -89,7 +89,8 @@ def hold_directory(directory: str | Path, what: str = "run directory",
         try:
             yield directory
         finally:
-            _held[key] -= 1
+            if key in _held:  # not in a forked child, which has let go of the directory
+                _held[key] -= 1
         return
     fd = os.open(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -106,11 +107,12 @@ def hold_directory(directory: str | Path, what: str = "run directory",
         with _sigterm_unwinds():
             yield directory
     finally:
-        for folder in (directory, *(directory / name for name in folders)):
-            for leftover in folder.glob("*.tmp"):
-                leftover.unlink(missing_ok=True)
-        del _held[key], _lock_fds[key]
-        os.close(fd)
+        if _lock_fds.get(key) == fd:  # not in a forked child, which has let go of the directory
+            for folder in (directory, *(directory / name for name in folders)):
+                for leftover in folder.glob("*.tmp"):
+                    leftover.unlink(missing_ok=True)
+            del _held[key], _lock_fds[key]
+            os.close(fd)
 
 
 @contextlib.contextmanager

@@ -40,4 +40,4 @@ squash_model_scales: false  # the continuous agent's N model-scale entries (eta)
 state_dependent_std: false  # Gaussian log-std from a head on the actor features instead of a free parameter per dimension; allowed any value
 checkpoint_every: 25  # updates between two checkpoints (one is always written at the end); allowed [1, 1000000]
 torch_threads: 1  # torch intra-op threads (small MLPs: 1 is fastest on 2 cores); allowed [1, 256]
-learner_workers: 1  # worker processes that hold the learners of all agents but the first, which act and learn there while the main process does the first agent's (0: all in the main process); the numbers are the same either way, only the wall time differs; allowed [0, 64]
+learner_workers: 1  # worker processes that hold the learners of all agents but the first, which act and learn there while the main process does the first agent's (0: all in the main process; Linux with torch_threads 1 only, else 0); the numbers are the same either way, only the wall time differs; allowed [0, 64]
