@@ -6,6 +6,7 @@ import copy
 import csv
 import multiprocessing
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -146,6 +147,7 @@ def test_large_requests_to_a_worker_with_two_agents_do_not_deadlock():
     signal.alarm(60)
     try:
         obs = {agent: np.zeros((2048, learner.obs_dim), np.float32) for agent, learner in learners.items()}
+        assert len(pickle.dumps([obs[a] for a in group.remote])) > 2**20  # far beyond a pipe's 64 KiB buffer
         actions = group.act(obs)
         assert {agent: a.shape[0] for agent, a in actions.items()} == dict.fromkeys(learners, 2048)
     finally:
@@ -165,12 +167,12 @@ def test_the_first_agent_and_custom_learners_stay_in_the_main_process():
     class Custom:  # any object with the Learner methods; not a PPOLearner, so it is not moved
         pass
 
+    class Subclass(PPOLearner):  # may keep state outside state_dict, which a worker would not send back
+        pass
+
     learners["continuous_agent"] = Custom()
-    group = LearnerGroup(learners, workers=2)
-    try:
-        assert group.remote == {"power_agent": 0}
-    finally:
-        group.close()
+    learners["power_agent"].__class__ = Subclass
+    assert LearnerGroup(learners, workers=2).remote == {}
 
 
 def test_a_failure_in_a_worker_is_raised_in_the_main_process_with_its_traceback(monkeypatch):
@@ -184,6 +186,57 @@ def test_a_failure_in_a_worker_is_raised_in_the_main_process_with_its_traceback(
     monkeypatch.setattr(PPOLearner, "update", failing_update)  # before the fork: the worker has it too
     with pytest.raises(RuntimeError, match=r"update of continuous_agent:(.|\n)*ValueError: injected failure"):
         train(tiny(learner_workers=1), EASY)
+    assert not multiprocessing.active_children()
+
+
+def test_a_failure_in_a_workers_observe_is_raised_at_the_next_answer(monkeypatch):
+    original = PPOLearner.observe
+
+    def failing_observe(self, *args):
+        if self.is_box:
+            raise ValueError("injected failure")
+        return original(self, *args)
+
+    monkeypatch.setattr(PPOLearner, "observe", failing_observe)
+    with pytest.raises(RuntimeError, match=r"observe_slot of continuous_agent:(.|\n)*ValueError: injected failure"):
+        train(tiny(learner_workers=1), EASY)
+    assert not multiprocessing.active_children()
+
+
+def test_the_workers_stop_when_the_final_sync_fails(monkeypatch):
+    original = PPOLearner.state_dict
+
+    def failing_state_dict(self):
+        if self.is_box:
+            raise ValueError("injected failure")
+        return original(self)
+
+    monkeypatch.setattr(PPOLearner, "state_dict", failing_state_dict)
+    with pytest.raises(RuntimeError, match=r"state_dict of continuous_agent"):
+        train(tiny(learner_workers=1), EASY)  # no run directory: close() is the only sync
+    assert not multiprocessing.active_children()
+
+
+def test_a_run_without_a_run_directory_returns_the_learners_of_one_process():
+    """Without checkpoints, the sync at the end is close()'s alone."""
+    one, two = (train(tiny(learner_workers=w), EASY) for w in (0, 1))
+    assert_same_tensors({a: x.state_dict() for a, x in two.learners.items()},
+                        {a: x.state_dict() for a, x in one.learners.items()})
+
+
+def test_a_group_is_unusable_after_a_failed_call(monkeypatch):
+    """The worker's answer to the failed call is left unread: a later call must not take it for its own."""
+    learners = build_learners(tiny(), EASY)
+    group = LearnerGroup(learners, workers=1)
+    obs = {agent: np.zeros((4, learner.obs_dim), np.float32) for agent, learner in learners.items()}
+    try:
+        monkeypatch.setattr(learners["channel_agent"], "act", lambda obs: (_ for _ in ()).throw(ValueError("x")))
+        with pytest.raises(ValueError):
+            group.act(obs)
+        with pytest.raises(RuntimeError, match="unusable after a failure"):
+            group.act(obs)
+    finally:
+        group.close()  # without the sync, which would read the stale answer
     assert not multiprocessing.active_children()
 
 
@@ -230,11 +283,16 @@ def test_a_killed_training_process_leaves_no_worker_and_no_lock_behind(tmp_path)
             time.sleep(0.05)
         children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
         assert len(children) == 1  # the continuous agent's learner worker
+        lock = (out / ".lock").resolve()
+        worker_files = [os.readlink(fd) for fd in Path(f"/proc/{children[0]}/fd").iterdir()]
+        assert str(lock) not in worker_files  # it let go of the lock file when forked
         # Stopped, the worker can neither read the end of its pipe nor close anything itself: it ends only
         # by the death signal it asked for (and had let go of the lock file when forked).
         os.kill(int(children[0]), signal.SIGSTOP)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
+        if proc.poll() is None:  # an assertion above failed: do not leave the trainer running
+            proc.kill()
         proc.wait(timeout=30)
     assert lock_holder(out) is None
     worker = Path(f"/proc/{children[0]}")

@@ -310,8 +310,8 @@ class TrainingRun:
         self.tracker = EpisodeTracker(self.state, self.agents)
         # Forked before the logger starts TensorBoard's writer thread: a fork copies only the calling thread.
         self.group = LearnerGroup(self.learners, cfg.learner_workers, cfg.torch_threads)
-        resumed_rows = (len(self.state.updates), self.state.episodes) if checkpoint is not None else None
         try:
+            resumed_rows = (len(self.state.updates), self.state.episodes) if checkpoint is not None else None
             self.logger = RunLogger(out, self.agents, resumed_rows, self.state.global_step)
         except BaseException:
             self.group.close(sync=False)

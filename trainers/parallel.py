@@ -19,9 +19,11 @@ unpickled. Workers are started with ``fork``, so on Linux only (macOS's system l
 survive a fork, and Windows has none), and only with ``torch_threads`` 1: torch's OpenMP thread
 pool does not survive a fork either, and a child that runs torch ops on more than one thread after
 its parent has hangs. Otherwise every learner stays in the main process, as do learners that are
-not :class:`~trainers.ppo.PPOLearner` (``train(learners=...)``). A fork copies only the calling
-thread; the run forks before its logger starts TensorBoard's writer thread, and the worker touches
-nothing another thread of the caller may hold.
+not :class:`~trainers.ppo.PPOLearner` itself (``train(learners=...)``, subclasses included: they
+may keep state outside ``state_dict``). A fork copies only the calling thread; the run forks before
+its logger starts TensorBoard's writer thread, and the worker touches nothing another thread of the
+caller may hold. After a failed call a group is unusable (a worker's answer may be left unread):
+every later call raises, and :meth:`LearnerGroup.close` stops the workers without syncing.
 """
 
 from __future__ import annotations
@@ -135,7 +137,8 @@ class LearnerGroup:
 
     def __init__(self, learners: Mapping[str, Learner], workers: int, torch_threads: int = 1) -> None:
         self.learners = dict(learners)
-        movable = [a for a in list(self.learners)[1:] if isinstance(self.learners[a], PPOLearner)]
+        # PPOLearner itself only: a subclass may keep state outside state_dict, which a worker would not send back.
+        movable = [a for a in list(self.learners)[1:] if type(self.learners[a]) is PPOLearner]
         if not sys.platform.startswith("linux") or torch_threads != 1:
             movable = []
         workers = min(workers, len(movable))
@@ -143,20 +146,27 @@ class LearnerGroup:
         self._processes: list[multiprocessing.process.BaseProcess] = []
         self._conns: list[Connection] = []
         self._synced = True  # the main process's copies hold the workers' learners' state
+        self._failed = False  # a call failed: a worker's answer may be unread, so no later call can trust one
         context = multiprocessing.get_context("fork") if workers else None
-        for index in range(workers):
-            theirs = {agent: self.learners[agent] for agent, w in self.remote.items() if w == index}
-            parent_end, child_end = context.Pipe()
-            process = context.Process(target=_serve, args=(child_end, theirs, [*self._conns, parent_end]),
-                                      name=f"uav-marl-learner-{index}", daemon=True)
-            process.start()
-            child_end.close()
-            self._processes.append(process)
-            self._conns.append(parent_end)
+        try:
+            for index in range(workers):
+                theirs = {agent: self.learners[agent] for agent, w in self.remote.items() if w == index}
+                parent_end, child_end = context.Pipe()
+                process = context.Process(target=_serve, args=(child_end, theirs, [*self._conns, parent_end]),
+                                          name=f"uav-marl-learner-{index}", daemon=True)
+                self._conns.append(parent_end)
+                process.start()
+                child_end.close()
+                self._processes.append(process)
+        except BaseException:
+            self.close(sync=False)
+            raise
 
     # Messages ----------------------------------------------------------------------------------
     def _send(self, requests: Mapping[str, tuple]) -> None:
         """One message per worker with its agents' (request name, *args), in agent order."""
+        if self._failed:
+            raise RuntimeError("this LearnerGroup is unusable after a failure; close it")
         by_worker: dict[int, list] = {}
         for agent, (request, *args) in requests.items():
             by_worker.setdefault(self.remote[agent], []).append((request, agent, tuple(args)))
@@ -194,9 +204,13 @@ class LearnerGroup:
         own done, then the workers' answers read (nothing for an unanswered request)."""
         function, answered = REQUESTS[request]
         self._send({agent: (request, *args[agent]) for agent in self.remote})
-        local = {agent: function(learner, *args[agent])
-                 for agent, learner in self.learners.items() if agent not in self.remote}
-        remote = self._answers(list(self.remote)) if answered else dict.fromkeys(self.remote)
+        try:
+            local = {agent: function(learner, *args[agent])
+                     for agent, learner in self.learners.items() if agent not in self.remote}
+            remote = self._answers(list(self.remote)) if answered else dict.fromkeys(self.remote)
+        except BaseException:
+            self._failed = True
+            raise
         return {agent: local[agent] if agent in local else remote[agent] for agent in self.learners}
 
     # The Learner interface, for every agent at once ----------------------------------------------
@@ -229,7 +243,7 @@ class LearnerGroup:
         copies (unless nothing has changed since the last :meth:`state_dicts`). The workers stop even
         if that fails."""
         try:
-            if sync and self.remote and not self._synced:
+            if sync and self.remote and not self._synced and not self._failed:
                 self.state_dicts()
         finally:
             for conn in self._conns:
@@ -238,7 +252,7 @@ class LearnerGroup:
                 conn.close()
             for process in self._processes:
                 process.join(timeout=5.0)
-                if process.is_alive():
-                    process.terminate()
+                if process.is_alive():  # busy, or stopped (SIGTERM would not end a stopped process)
+                    process.kill()
                     process.join()
             self._processes, self._conns, self.remote = [], [], {}
