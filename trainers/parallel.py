@@ -150,7 +150,7 @@ class LearnerGroup:
         context = multiprocessing.get_context("fork") if workers else None
         try:
             for index in range(workers):
-                theirs = {agent: self.learners[agent] for agent, w in self.remote.items() if w == index}
+                theirs = {agent: self.learners[agent] for agent in self._agents_of(index)}
                 parent_end, child_end = context.Pipe()
                 process = context.Process(target=_serve, args=(child_end, theirs, [*self._conns, parent_end]),
                                           name=f"uav-marl-learner-{index}", daemon=True)
@@ -177,17 +177,20 @@ class LearnerGroup:
                 self._raise_worker_ended(index)
         self._synced = False
 
-    def _answers(self, agents: list[str]) -> dict[str, Any]:
-        """The answers of the workers holding ``agents`` to the answered requests last sent them."""
+    def _agents_of(self, index: int) -> list[str]:
+        """The agents whose learners worker ``index`` holds, in agent order."""
+        return [agent for agent, worker in self.remote.items() if worker == index]
+
+    def _answers(self) -> dict[str, Any]:
+        """Every worker's answers to the answered requests last sent it, by agent."""
         values: dict[str, Any] = {}
-        for index in sorted({self.remote[agent] for agent in agents}):
-            conn = self._conns[index]
+        for index, conn in enumerate(self._conns):
             try:
                 _wait(conn)
                 answers = pickle.loads(conn.recv_bytes())
             except (EOFError, OSError):
                 self._raise_worker_ended(index)
-            for agent, (status, value) in zip([a for a in agents if self.remote[a] == index], answers, strict=True):
+            for agent, (status, value) in zip(self._agents_of(index), answers, strict=True):
                 if status != "ok":
                     raise RuntimeError(f"a learner failed in its worker process: {value}")
                 values[agent] = value
@@ -196,8 +199,8 @@ class LearnerGroup:
     def _raise_worker_ended(self, index: int) -> NoReturn:
         process = self._processes[index]
         process.join(timeout=1.0)
-        agents = [agent for agent, w in self.remote.items() if w == index]
-        raise RuntimeError(f"the worker process of {', '.join(agents)} ended (exit code {process.exitcode})") from None
+        raise RuntimeError(f"the worker process of {', '.join(self._agents_of(index))} ended "
+                           f"(exit code {process.exitcode})") from None
 
     def _all(self, request: str, args: Mapping[str, tuple]) -> dict[str, Any]:
         """``request(*args[agent])`` of every agent: the workers' sent first, then the main process's
@@ -207,7 +210,7 @@ class LearnerGroup:
         try:
             local = {agent: function(learner, *args[agent])
                      for agent, learner in self.learners.items() if agent not in self.remote}
-            remote = self._answers(list(self.remote)) if answered else dict.fromkeys(self.remote)
+            remote = self._answers() if answered else dict.fromkeys(self.remote)
         except BaseException:
             self._failed = True
             raise

@@ -24,21 +24,19 @@ from pathlib import Path
 LOCK_NAME = ".lock"
 SIGTERM_EXIT_STATUS = 128 + signal.SIGTERM  # what a shell reports for a process ended by SIGTERM
 
-# Directories this process holds, with how many nested holds: train() inside `uav-marl train`, which
-# holds the directory first, must not lock itself out (flock locks of two opens of one file conflict).
+# Directories this process holds, with their lock files' descriptors: a nested hold (train() inside
+# `uav-marl train`, which holds the directory first) must not lock itself out (flock locks of two opens
+# of one file conflict), and a forked child closes its copies of them.
 _held: dict[Path, int] = {}
-# The lock file descriptors of the directories held, by directory.
-_lock_fds: dict[Path, int] = {}
 
 
 def _forget_locks_in_child() -> None:
     """In a forked child (trainers.parallel's learner workers): close its copies of the lock files.
     The parent keeps its locks (a flock lock lasts while any descriptor of the open file does), and a
     child outliving a killed parent must not keep the directory locked."""
-    for fd in _lock_fds.values():
+    for fd in _held.values():
         with contextlib.suppress(OSError):
             os.close(fd)
-    _lock_fds.clear()
     _held.clear()
 
 
@@ -85,12 +83,7 @@ def hold_directory(directory: str | Path, what: str = "run directory",
     directory.mkdir(parents=True, exist_ok=True)
     key = directory.resolve()
     if key in _held:
-        _held[key] += 1
-        try:
-            yield directory
-        finally:
-            if key in _held:  # not in a forked child, which has let go of the directory
-                _held[key] -= 1
+        yield directory
         return
     fd = os.open(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -101,17 +94,16 @@ def hold_directory(directory: str | Path, what: str = "run directory",
         raise DirectoryInUse(in_use_message(directory, pid, what)) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    _held[key] = 1
-    _lock_fds[key] = fd
+    _held[key] = fd
     try:
         with _sigterm_unwinds():
             yield directory
     finally:
-        if _lock_fds.get(key) == fd:  # not in a forked child, which has let go of the directory
+        if _held.get(key) == fd:  # not in a forked child, which has let go of the directory
             for folder in (directory, *(directory / name for name in folders)):
                 for leftover in folder.glob("*.tmp"):
                     leftover.unlink(missing_ok=True)
-            del _held[key], _lock_fds[key]
+            del _held[key]
             os.close(fd)
 
 
