@@ -110,6 +110,44 @@ def test_kernel_matches_reference(layout, num_users, num_channels):
         np.testing.assert_allclose(compiled.cnr, reference.cnr, rtol=RTOL, atol=0)
 
 
+@pytest.mark.parametrize("k_factor", [0.0, 10.0, 1e4])
+def test_fading_block_is_the_references_draw(k_factor):
+    """kernel.draw_power_gain_block takes from the generator exactly what physics.rician_power_gain
+    takes and gives the same |g|^2 bit for bit: 1.2M normals per K, so that the ziggurat's rare
+    branches (the wedge and the tail, which call exp and log) are met too."""
+    from uav_marl import kernel, physics
+
+    los, scatter = np.sqrt(k_factor / (k_factor + 1.0)), np.sqrt(0.5 / (k_factor + 1.0))
+    for seed, shape in enumerate([(128, 5, 3), (16, 64, 16), (1, 1, 1), (128, 1, 16)]):
+        drawn, expected = np.random.default_rng(seed), np.random.default_rng(seed)
+        for _ in range(18):
+            block = np.empty(shape)
+            kernel.draw_power_gain_block(drawn, los, scatter, block)
+            np.testing.assert_array_equal(block, physics.rician_power_gain(expected, shape, k_factor))
+        assert drawn.bit_generator.state == expected.bit_generator.state
+
+
+@pytest.mark.parametrize("num_users, num_channels", [(64, 16), (3, 2)])
+def test_engines_draw_the_same_random_numbers(num_users, num_channels):
+    """Over many slots (fading blocks refilled several times at N = 64, M = 16: 16 slots a block),
+    with autoreset and random user positions drawn from the same generators, both engines hold the
+    same fading blocks, user positions and generator states, bit for bit."""
+    cfg = EnvConfig(num_users=num_users, num_channels=num_channels, randomize_users=True, max_time_s=3.0)
+    reference = UAVSemComVector(2, "hybrid", cfg, engine="reference")
+    compiled = UAVSemComVector(2, "hybrid", cfg, engine="kernel")
+    reference.reset(seed=3)
+    compiled.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(140):
+        actions = random_actions(reference, rng)
+        reference.step(actions)
+        compiled.step(actions)
+    ref_state, state = reference.get_state(), compiled.get_state()
+    for name in ("_fading", "_fading_pos", "users_xy_m", "step_count"):
+        np.testing.assert_array_equal(state[name], ref_state[name], err_msg=name)
+    assert state["rng_states"] == ref_state["rng_states"]
+
+
 def test_actions_of_any_layout_and_dtype_use_the_compiled_signature():
     """Strided, float32, int8 and read-only actions are converted before the kernel, so each kernel
     keeps the one signature it was compiled for (another would cost a compilation, ~3 s)."""

@@ -8,11 +8,14 @@ move of eq. (18), the episode end, the next slot's CNR of eqs. (3), (4), (6), (7
 observations. ``uav_marl.physics`` stays the readable reference of every equation;
 ``tests/test_kernel.py`` checks that both give the same numbers.
 
-Randomness stays outside: the Rician fading is drawn with each copy's numpy generator in blocks
-(``UAVSemComVector._refill_fading``) and the kernels only read the block, so the random stream is the
-reference's. Kernels are compiled on first use and cached on disk: in ``NUMBA_CACHE_DIR`` when it is
-set, else next to this file, else (read-only install) in numba's per-user cache directory; where no
-location is writable they are compiled again in every process.
+Randomness: each copy's Rician fading is drawn in blocks (``UAVSemComVector._refill_fading``) from
+the copy's own numpy generator by :func:`draw_power_gain_block`, which takes the same normals from it
+as ``physics.rician_power_gain`` (numba's ``Generator.standard_normal`` is numpy's algorithm on the
+same bit generator) and gives the same numbers; the step kernels only read the block.
+
+Kernels are compiled on first use and cached on disk: in ``NUMBA_CACHE_DIR`` when it is set, else
+next to this file, else (read-only install) in numba's per-user cache directory; where no location
+is writable they are compiled again in every process.
 """
 
 from __future__ import annotations
@@ -83,6 +86,24 @@ def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cn
     params[OBSERVES_POSITIONS] = cfg.observes_positions
     params[OBSERVES_TIME] = cfg.observe_time
     return params
+
+
+@_compiled
+def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
+    """Fill ``block`` with |g|^2 of eq. (5) drawn from ``rng``: the numbers, and the generator state
+    after, of ``physics.rician_power_gain(rng, block.shape, K)`` (2 normals per value, all the x's of
+    the block before all its y's), in about half numpy's time per normal.
+
+    rng: numpy Generator. los_amplitude: sqrt(K / (K + 1)); scatter_scale: sqrt(1 / (2 (K + 1))),
+    both as numpy computes them. block: C-contiguous float64 array of any shape (written).
+    """
+    values = block.reshape(-1)
+    for j in range(values.size):
+        x = rng.standard_normal() * scatter_scale + los_amplitude
+        values[j] = x * x
+    for j in range(values.size):
+        y = rng.standard_normal() * scatter_scale
+        values[j] = values[j] + y * y
 
 
 @_compiled

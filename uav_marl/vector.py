@@ -182,6 +182,9 @@ class UAVSemComVector:
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
         self._fading_pos = np.full(b, self._fading_slots, dtype=np.int64)
+        # The two constants of physics.rician_power_gain, computed as it computes them.
+        k = float(cfg.rician_k)
+        self._los_amplitude, self._scatter_scale = float(np.sqrt(k / (k + 1.0))), float(np.sqrt(0.5 / (k + 1.0)))
         self._all = np.arange(b)
         self._no_power_action = np.zeros((b, 0))
         self._needs_reset = True
@@ -272,9 +275,14 @@ class UAVSemComVector:
         slots = self._fading_slots
         if self._fading_pos[idx].max() >= slots:
             spent = idx[self._fading_pos[idx] >= slots]
-            for i in spent:
-                self._fading[i] = physics.rician_power_gain(self._rngs[i], (slots, self._n, self._m),
-                                                            self.config.rician_k)
+            if self.engine == "kernel":
+                for i in spent:
+                    kernel.draw_power_gain_block(self._rngs[i], self._los_amplitude, self._scatter_scale,
+                                                 self._fading[i])
+            else:
+                for i in spent:
+                    self._fading[i] = physics.rician_power_gain(self._rngs[i], (slots, self._n, self._m),
+                                                                self.config.rician_k)
             self._fading_pos[spent] = 0
             self._update_fading_db(spent)
 
