@@ -5,15 +5,19 @@ and batched env-steps/s, and the first step of a fresh process.
     python benchmarks/env_speed.py --num-users 32 --num-channels 8 --batch-sizes 1 1024
     python benchmarks/env_speed.py --duration 2 --repeats 7 --batch-sizes 1 64 1024 4096
     python benchmarks/env_speed.py --scaling                       # step cost against N x M at B = 64
+    python benchmarks/env_speed.py --threads 1                     # the batched kernel on one thread only
 
-Each figure is the median over ``--repeats`` timed runs of about ``--duration`` seconds each, after a
-short warm-up; the two engines alternate within each repeat, and the speed-up is the median of the
-per-repeat ratios. Actions are drawn beforehand from the action spaces (a pool cycled through), so
-the timings are of the env only; episode ends are included (the single env is reset when its episode
-ends, the batched simulator autoresets). The first step of a fresh process (import, reset and one
-step, with the kernels loaded from numba's on-disk cache) is timed in a child process. ``--scaling``
-times the batched step instead over a grid of N and M and prints the cost per env-step. Aims from
-issue 11 at N = 5: single >= 25k steps/s, batched B = 1024 >= 3M env-steps/s and >= 4x the reference.
+Each figure is the median over ``--repeats`` timed runs of about ``--duration`` seconds each, after
+a short warm-up; the variants alternate within each repeat, and a speed-up is the median of the
+per-repeat ratios to the reference. The batched rows also time the kernel on ``--threads`` of numba's
+threads (``UAVSemComVector(num_threads=...)``; by default numba's NUMBA_NUM_THREADS, the number of
+cores), which gives the same numbers as one thread. Actions are drawn beforehand from the action
+spaces (a pool cycled through), so the timings are of the env only; episode ends are included (the
+single env is reset when its episode ends, the batched simulator autoresets). The first step of a
+fresh process (import, reset and one step, with the kernels loaded from numba's on-disk cache) is
+timed in a child process. ``--scaling`` times the batched step instead over a grid of N and M and
+prints the cost per env-step. Aims from issue 11 at N = 5: single >= 25k steps/s, batched B = 1024
+>= 3M env-steps/s and >= 4x the reference.
 """
 
 from __future__ import annotations
@@ -30,9 +34,10 @@ import numba
 import numpy as np
 
 import uav_marl
-from uav_marl import UAVSemComVector
+from uav_marl import UAVSemComVector, kernel
 from uav_marl.baselines import make_random
-from uav_marl.vector import ENGINES
+
+THREADED = "kernel_threads"  # the kernel engine on --threads threads (batched rows)
 
 POOL = 64  # distinct pre-drawn actions cycled through
 SCALING_USERS = (1, 4, 16, 32, 64)
@@ -70,10 +75,14 @@ def time_single(config: uav_marl.EnvConfig, layout: str, engine: str, duration: 
             return steps / (now - start)
 
 
-def time_batched(config: uav_marl.EnvConfig, layout: str, engine: str, num_envs: int, duration: float,
-                 seed: int = 0) -> float:
-    """Env-steps per second (copies x steps) of ``UAVSemComVector(num_envs)`` with autoreset."""
-    sim = UAVSemComVector(num_envs, layout, config, autoreset=True, engine=engine)
+def time_batched(config: uav_marl.EnvConfig, layout: str, variant: str, num_envs: int, duration: float,
+                 num_threads: int = 1, seed: int = 0) -> float:
+    """Env-steps per second (copies x steps) of ``UAVSemComVector(num_envs)`` with autoreset; ``variant``
+    an engine, or THREADED for the kernel on ``num_threads`` threads."""
+    if variant == THREADED:
+        sim = UAVSemComVector(num_envs, layout, config, engine="kernel", num_threads=num_threads)
+    else:
+        sim = UAVSemComVector(num_envs, layout, config, engine=variant)
     obs, _ = sim.reset(seed=seed)
     policy = make_random(seed)
     pool = [policy(obs, sim) for _ in range(min(POOL, max(4, 4096 // num_envs)))]
@@ -89,16 +98,21 @@ def time_batched(config: uav_marl.EnvConfig, layout: str, engine: str, num_envs:
             return steps * num_envs / (now - start)
 
 
-def compare_engines(rate, repeats: int, duration: float, warmup: float) -> dict[str, object]:
-    """rate(engine, seconds) -> per second; the engines alternate in every repeat."""
-    for engine in ENGINES:
-        rate(engine, warmup)
-    runs: dict[str, list[float]] = {engine: [] for engine in ENGINES}
+def compare_engines(rate, repeats: int, duration: float, warmup: float,
+                    variants: tuple[str, ...] = ("kernel", "reference")) -> dict[str, object]:
+    """rate(variant, seconds) -> per second; the variants alternate in every repeat. ``speedup`` is
+    the median per-repeat ratio of the kernel to the reference, ``threads_speedup`` the threaded
+    kernel's (when it ran)."""
+    for variant in variants:
+        rate(variant, warmup)
+    runs: dict[str, list[float]] = {variant: [] for variant in variants}
     for _ in range(repeats):
-        for engine in ENGINES:
-            runs[engine].append(rate(engine, duration))
-    result: dict[str, object] = {engine: {"median": statistics.median(r), "all": r} for engine, r in runs.items()}
-    result["speedup"] = statistics.median(k / r for k, r in zip(runs["kernel"], runs["reference"], strict=True))
+        for variant in variants:
+            runs[variant].append(rate(variant, duration))
+    result: dict[str, object] = {variant: {"median": statistics.median(r), "all": r} for variant, r in runs.items()}
+    for key, variant in (("speedup", "kernel"), ("threads_speedup", THREADED)):
+        if variant in runs:
+            result[key] = statistics.median(k / r for k, r in zip(runs[variant], runs["reference"], strict=True))
     return result
 
 
@@ -116,10 +130,10 @@ def scaling(layout: str, num_envs: int, repeats: int, duration: float, warmup: f
     for num_users in SCALING_USERS:
         for num_channels in SCALING_CHANNELS:
             config = uav_marl.EnvConfig(num_users=num_users, num_channels=num_channels)
-            row = compare_engines(lambda engine, d, c=config: time_batched(c, layout, engine, num_envs, d),
+            row = compare_engines(lambda variant, d, c=config: time_batched(c, layout, variant, num_envs, d),
                                   repeats, duration, warmup)
             rows.append({"num_users": num_users, "num_channels": num_channels, "speedup": row["speedup"],
-                         **{f"{engine}_us": 1e6 / row[engine]["median"] for engine in ENGINES}})
+                         **{f"{engine}_us": 1e6 / row[engine]["median"] for engine in ("kernel", "reference")}})
     return rows
 
 
@@ -145,10 +159,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-first-step", action="store_true", help="skip timing a fresh process's first step")
     parser.add_argument("--scaling", action="store_true", help="only the step cost over a grid of N and M")
     parser.add_argument("--scaling-batch", type=int, default=64, metavar="B", help="B of --scaling (default 64)")
+    parser.add_argument("--threads", type=int, default=kernel.MAX_THREADS, metavar="T",
+                        help=f"threads of the batched kernel's extra column, 1 for none (default {kernel.MAX_THREADS}, "
+                             f"numba's NUMBA_NUM_THREADS)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.duration <= 0 or args.warmup < 0 or any(b < 1 for b in args.batch_sizes):
         parser.error("--repeats and --batch-sizes must be >= 1, --duration > 0, --warmup >= 0")
+    if not 1 <= args.threads <= kernel.MAX_THREADS:
+        parser.error(f"--threads must be in [1, {kernel.MAX_THREADS}] (numba's NUMBA_NUM_THREADS)")
     if args.scaling:
         rows = scaling(args.layout, args.scaling_batch, args.repeats, args.duration, args.warmup)
         if args.json:
@@ -162,13 +181,17 @@ def main(argv: list[str] | None = None) -> int:
         "layout": args.layout, "num_users": args.num_users, "num_channels": args.num_channels,
         "duration_s": args.duration, "repeats": args.repeats, "python": platform.python_version(),
         "numpy": np.__version__, "numba": numba.__version__, "machine": platform.machine(),
+        "threads": args.threads, "threading_layer": None,
     }
     results["single"] = compare_engines(lambda engine, d: time_single(config, args.layout, engine, d),
                                         args.repeats, args.duration, args.warmup)
+    variants = ("kernel", THREADED, "reference") if args.threads > 1 else ("kernel", "reference")
     results["batched"] = {
-        b: compare_engines(lambda engine, d, b=b: time_batched(config, args.layout, engine, b, d),
-                           args.repeats, args.duration, args.warmup)
+        b: compare_engines(lambda variant, d, b=b: time_batched(config, args.layout, variant, b, d, args.threads),
+                           args.repeats, args.duration, args.warmup, variants)
         for b in args.batch_sizes}
+    if args.threads > 1:
+        results["threading_layer"] = numba.threading_layer()
     if not args.no_first_step:
         results["first_step_s"] = first_step_seconds(args.layout, args.num_users, args.num_channels)
 
@@ -177,12 +200,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"uav_semcom_v0 {args.layout}, N = {args.num_users}, M = {args.num_channels}: median of {args.repeats} x "
           f"{args.duration:g} s (python {results['python']}, numpy {results['numpy']}, numba {results['numba']})")
-    print(f"  {'':22s} {'kernel':>14s} {'reference':>14s} {'speed-up':>9s}")
+    threaded = f"{args.threads} threads"
+    print(f"  {'':22s} {'kernel':>14s} {'reference':>14s} {'speed-up':>9s}"
+          + (f" {'kernel, ' + threaded:>20s} {'speed-up':>9s}" if args.threads > 1 else ""))
     rows = [("single ParallelEnv", results["single"], "steps/s")]
     rows += [(f"batched B = {b}", row, "env-steps/s") for b, row in results["batched"].items()]
     for name, row, unit in rows:
-        print(f"  {name:22s} {row['kernel']['median']:14,.0f} {row['reference']['median']:14,.0f} "
-              f"{row['speedup']:8.2f}x  {unit}")
+        line = (f"  {name:22s} {row['kernel']['median']:14,.0f} {row['reference']['median']:14,.0f} "
+                f"{row['speedup']:8.2f}x")
+        if THREADED in row:
+            line += f" {row[THREADED]['median']:20,.0f} {row['threads_speedup']:8.2f}x"
+        elif args.threads > 1:
+            line += f" {'':20s} {'':9s}"
+        print(f"{line}  {unit}")
+    if args.threads > 1:
+        print(f"  (threads: numba's {results['threading_layer']} layer; the single env runs on one thread)")
     if "first_step_s" in results:
         print(f"  first step of a fresh process (import, reset, step; cached kernels): {results['first_step_s']:.2f} s")
     print("  (aims at N = 5: single >= 25,000 steps/s; batched B = 1024 >= 3,000,000 env-steps/s and >= 4x)")

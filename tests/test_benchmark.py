@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,22 +17,36 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_env_speed_benchmark_runs(capsys):
+    """In this process with --threads 1 (numba's thread pool stays out of the test process, whose
+    other tests fork); the threaded column in a child process."""
     spec = importlib.util.spec_from_file_location("env_speed", ROOT / "benchmarks" / "env_speed.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main(["--duration", "0.05", "--repeats", "2", "--warmup", "0", "--batch-sizes", "1", "8",
-                        "--no-first-step", "--json"]) == 0
+                        "--no-first-step", "--threads", "1", "--json"]) == 0
     results = json.loads(capsys.readouterr().out)
     assert (results["num_users"], results["num_channels"]) == (5, 3) and "first_step_s" not in results
     assert set(results["batched"]) == {"1", "8"}
     for row in [results["single"], *results["batched"].values()]:
         for engine in ("kernel", "reference"):
             assert row[engine]["median"] > 0 and len(row[engine]["all"]) == 2
-        assert row["speedup"] > 0
+        assert row["speedup"] > 0 and module.THREADED not in row
     assert module.main(["--duration", "0.05", "--repeats", "1", "--warmup", "0", "--batch-sizes", "2",
-                        "--num-users", "3", "--num-channels", "2"]) == 0
+                        "--num-users", "3", "--num-channels", "2", "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert "single ParallelEnv" in out and "N = 3, M = 2" in out and "first step of a fresh process" in out
+    with pytest.raises(SystemExit):
+        module.main(["--threads", "0"])
+    threaded = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "env_speed.py"), "--duration", "0.05", "--repeats", "2",
+         "--warmup", "0", "--batch-sizes", "16", "--no-first-step", "--threads", "2", "--json"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "NUMBA_NUM_THREADS": "2"})
+    assert threaded.returncode == 0, threaded.stderr[-2000:]
+    results = json.loads(threaded.stdout)
+    row = results["batched"]["16"]
+    assert results["threads"] == 2 and results["threading_layer"]
+    assert row[module.THREADED]["median"] > 0 and len(row[module.THREADED]["all"]) == 2
+    assert row["threads_speedup"] > 0 and module.THREADED not in results["single"]
     assert module.main(["--scaling", "--scaling-batch", "2", "--duration", "0.02", "--repeats", "1", "--warmup", "0",
                         "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["scaling"]

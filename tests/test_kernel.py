@@ -146,6 +146,7 @@ def test_engines_draw_the_same_random_numbers(num_users, num_channels):
     for name in ("_fading", "_fading_pos", "users_xy_m", "step_count"):
         np.testing.assert_array_equal(state[name], ref_state[name], err_msg=name)
     assert state["rng_states"] == ref_state["rng_states"]
+    np.testing.assert_array_equal(compiled._fading_db, 10.0 * np.log10(ref_state["_fading"]))
 
 
 def test_actions_of_any_layout_and_dtype_use_the_compiled_signature():

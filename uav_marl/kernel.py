@@ -40,15 +40,28 @@ POWER_FROM_POWER_AGENT = 2  # 'triple': the power agent's action
  MAX_STEPS, PER_BIT_UTILITY, POWER_SOURCE, CNR_OBS_SCALE, CNR_OBS_OFFSET, OBSERVES_POSITIONS,
  OBSERVES_TIME, NUM_PARAMS) = range(33)
 INV_LN2 = 1.0 / math.log(2.0)
+MAX_THREADS = numba.config.NUMBA_NUM_THREADS  # the most threads numba.set_num_threads accepts
 INV_LN10 = 1.0 / math.log(10.0)
 
 
-def _compiled(function):
+def _compiled(function, **options):
     """numba.njit with the on-disk cache, or without it where numba finds no writable cache location."""
     try:
-        return numba.njit(cache=True)(function)
+        return numba.njit(cache=True, **options)(function)
     except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(function)
+        return numba.njit(**options)(function)
+
+
+def _compiled_parallel(function):
+    """For the kernels whose numba.prange loops run on numba's threads."""
+    return _compiled(function, parallel=True)
+
+
+def _compiled_inline(function):
+    """For the per-copy helpers, inlined into their callers by numba: a call of a compiled function
+    updates the reference count of every array it is passed, twice, with atomic instructions, which
+    took a sixth of the step's time (and contends between threads)."""
+    return _compiled(function, inline="always")
 
 
 def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cnr_obs_offset: float) -> np.ndarray:
@@ -106,56 +119,76 @@ def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
         values[j] = values[j] + y * y
 
 
-@_compiled
+@_compiled_parallel
+def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, scatter_scale, fading):
+    """draw_power_gain_block for each copy of ``copies``, split into ``num_ranges`` ranges drawn side by
+    side on numba's threads: ``fading[i]`` from ``rngs[i]`` (a numba.typed.List of the copies'
+    Generators), each copy from its own generator.
+
+    copies: (K,) distinct int copy indices. fading: (B, S, N, M) blocks (rows of ``copies`` written).
+    """
+    count = copies.shape[0]
+    for part in numba.prange(num_ranges):
+        for j in range(part * count // num_ranges, (part + 1) * count // num_ranges):
+            copy = copies[j]
+            draw_power_gain_block(rngs[copy], los_amplitude, scatter_scale, fading[copy])
+
+
+@_compiled_inline
 def _decoded_before(power_a: float, received_a: float, power_b: float, received_b: float) -> bool:
     """SIC order of eq. (8): higher transmit power first, then higher received power (then lower index)."""
     return power_a > power_b or (power_a == power_b and received_a > received_b)
 
 
 @_compiled
-def _noma_sinr_of_copy(power, received, channel, num_channels, order, bucket_start, sinr):
-    """eq. (8) for one copy: gamma_n = p_n Gamma_n / (1 + sum of p_i Gamma_i over the users i of n's
-    channel decoded after n). The users are bucketed by channel (index order kept), each bucket is
-    put in SIC order by insertion sort (stable, so ties keep index order as in physics.noma_sinr),
-    and the interference is the running sum from the last-decoded user back. Unscheduled users
-    (channel 0) have zero received power, hence zero SINR.
+def _noma_sinr_of_copies(first, end, power_w, received, channel, num_channels, sinr):
+    """eq. (8) for copies first..end-1: gamma_n = p_n Gamma_n / (1 + sum of p_i Gamma_i over the users
+    i of n's channel decoded after n). Per copy, the users are bucketed by channel (index order kept),
+    each bucket is put in SIC order by insertion sort (stable, so ties keep index order as in
+    physics.noma_sinr), and the interference is the running sum from the last-decoded user back.
+    Unscheduled users (channel 0) have zero received power, hence zero SINR.
 
-    power, received, sinr: (N,) transmit power W, received SNR p Gamma, linear SINR (written).
-    channel: (N,) ints 0..M. order: (N,) and bucket_start: (M + 2,) int scratch arrays.
+    power_w, received, sinr: (B, N) transmit power W, received SNR p Gamma, linear SINR (rows
+    first..end-1 written). channel: (B, N) ints 0..M.
     """
-    num_users = channel.shape[0]
-    bucket_start[:] = 0
-    for n in range(num_users):
-        bucket_start[channel[n] + 1] += 1
-    for c in range(num_channels + 1):
-        bucket_start[c + 1] += bucket_start[c]
-    for n in range(num_users):  # bucket_start[c] walks from the start of bucket c to its end
-        c = channel[n]
-        order[bucket_start[c]] = n
-        bucket_start[c] += 1
-    lo = 0
-    for c in range(num_channels + 1):
-        hi = bucket_start[c]
-        for k in range(lo + 1, hi):
-            user = order[k]
-            j = k - 1
-            while j >= lo and _decoded_before(power[user], received[user], power[order[j]], received[order[j]]):
-                order[j + 1] = order[j]
-                j -= 1
-            order[j + 1] = user
-        decoded_later = 0.0
-        for k in range(hi - 1, lo - 1, -1):
-            user = order[k]
-            sinr[user] = received[user] / (1.0 + decoded_later)
-            decoded_later += received[user]
-        lo = hi
+    num_users = channel.shape[1]
+    order = np.empty(num_users, np.int64)
+    bucket_start = np.empty(num_channels + 2, np.int64)
+    for b in range(first, end):
+        bucket_start[:] = 0
+        for n in range(num_users):
+            bucket_start[channel[b, n] + 1] += 1
+        for c in range(num_channels + 1):
+            bucket_start[c + 1] += bucket_start[c]
+        for n in range(num_users):  # bucket_start[c] walks from the start of bucket c to its end
+            c = channel[b, n]
+            order[bucket_start[c]] = n
+            bucket_start[c] += 1
+        lo = 0
+        for c in range(num_channels + 1):
+            hi = bucket_start[c]
+            for k in range(lo + 1, hi):
+                user = order[k]
+                j = k - 1
+                while j >= lo and _decoded_before(power_w[b, user], received[b, user], power_w[b, order[j]],
+                                                  received[b, order[j]]):
+                    order[j + 1] = order[j]
+                    j -= 1
+                order[j + 1] = user
+            decoded_later = 0.0
+            for k in range(hi - 1, lo - 1, -1):
+                user = order[k]
+                sinr[b, user] = received[b, user] / (1.0 + decoded_later)
+                decoded_later += received[b, user]
+            lo = hi
 
 
 @_compiled
-def _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
-                       cnr, obs_channel, obs_continuous):
-    """Row b of the CNR at the UAV's position with the next slot of the fading block, and of the
-    observations (layout in uav_marl.env).
+def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
+                   cnr, obs_channel, obs_continuous):
+    """The CNR of copies ``copies`` at the UAV's position from the next slot of their fading block,
+    and their observation rows (layout in uav_marl.env), written in place; the step's last part, and
+    the first observation of a reset copy.
 
     CNR, eqs. (3), (4), (6), (7): Gamma_{n,m} = beta_0 d_n^(-alpha) |g_{n,m}|^2 / sigma^2 with
     d_n^2 = dx^2 + dy^2 + H^2; d^(-alpha) = exp(-alpha/2 ln d^2), whose logarithm also gives the
@@ -164,55 +197,45 @@ def _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, r
     Observations: U_res / U, the CNR in dB mapped to [-1, 1], the UAV (and user) positions
     2 x / L - 1, and t / T_max; float64 arithmetic rounded to float32.
 
+    copies: (K,) int copy indices, each with a fading slot left.
     fading, fading_db: (B, S, N, M) power gains |g|^2 drawn ahead and 10 log10 of them;
     fading_pos: (B,) next slot (advanced). uav_xy_m: (B, 2), users_xy_m: (B, N, 2), m.
-    remaining_bits: (B, N); step_count: (B,). cnr: (B, N, M) 1/W and the observations: row b written.
+    remaining_bits: (B, N); step_count: (B,). cnr: (B, N, M) 1/W and the observations: rows of
+    ``copies`` written.
     """
     num_users, num_channels = cnr.shape[1], cnr.shape[2]
-    slot = fading_pos[b]
-    fading_pos[b] = slot + 1
-    k = num_users
-    for n in range(num_users):
-        residual = remaining_bits[b, n] / params[DATA_BITS]
-        obs_channel[b, n] = residual
-        obs_continuous[b, n] = residual
-        dx = users_xy_m[b, n, 0] - uav_xy_m[b, 0]
-        dy = users_xy_m[b, n, 1] - uav_xy_m[b, 1]
-        log_distance_sq = math.log((dx * dx + dy * dy) + params[HEIGHT_SQ_M2])
-        beta = params[REF_GAIN] * math.exp(params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq)
-        user_db = params[CNR_DB_AT_1M] + 10.0 * INV_LN10 * params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq
-        for m in range(num_channels):
-            cnr[b, n, m] = beta * fading[b, slot, n, m] * params[INV_NOISE_POWER]
-            value = params[CNR_OBS_SCALE] * (user_db + fading_db[b, slot, n, m]) + params[CNR_OBS_OFFSET]
-            obs_channel[b, k] = min(max(value, -1.0), 1.0)
-            obs_continuous[b, k] = obs_channel[b, k]
-            k += 1
-    elapsed = step_count[b] / params[MAX_STEPS]
-    if params[OBSERVES_TIME]:
-        obs_channel[b, k] = elapsed
-    for axis in range(2):
-        obs_continuous[b, k + axis] = uav_xy_m[b, axis] * params[TWO_OVER_AREA] - 1.0
-    k += 2
-    if params[OBSERVES_POSITIONS]:
-        for n in range(num_users):
-            for axis in range(2):
-                obs_continuous[b, k] = users_xy_m[b, n, axis] * params[TWO_OVER_AREA] - 1.0
-                k += 1
-    if params[OBSERVES_TIME]:
-        obs_continuous[b, k] = elapsed
-
-
-@_compiled
-def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
-                   cnr, obs_channel, obs_continuous):
-    """The CNR of the given copies (reset ones) from their next fading slot, and their observation
-    rows, written in place.
-
-    copies: (K,) int copy indices, each with a fading slot left. Other arrays as in step_copies.
-    """
     for b in copies:
-        _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count,
-                           params, cnr, obs_channel, obs_continuous)
+        slot = fading_pos[b]
+        fading_pos[b] = slot + 1
+        k = num_users
+        for n in range(num_users):
+            residual = remaining_bits[b, n] / params[DATA_BITS]
+            obs_channel[b, n] = residual
+            obs_continuous[b, n] = residual
+            dx = users_xy_m[b, n, 0] - uav_xy_m[b, 0]
+            dy = users_xy_m[b, n, 1] - uav_xy_m[b, 1]
+            log_distance_sq = math.log((dx * dx + dy * dy) + params[HEIGHT_SQ_M2])
+            beta = params[REF_GAIN] * math.exp(params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq)
+            user_db = params[CNR_DB_AT_1M] + 10.0 * INV_LN10 * params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq
+            for m in range(num_channels):
+                cnr[b, n, m] = beta * fading[b, slot, n, m] * params[INV_NOISE_POWER]
+                value = params[CNR_OBS_SCALE] * (user_db + fading_db[b, slot, n, m]) + params[CNR_OBS_OFFSET]
+                obs_channel[b, k] = min(max(value, -1.0), 1.0)
+                obs_continuous[b, k] = obs_channel[b, k]
+                k += 1
+        elapsed = step_count[b] / params[MAX_STEPS]
+        if params[OBSERVES_TIME]:
+            obs_channel[b, k] = elapsed
+        for axis in range(2):
+            obs_continuous[b, k + axis] = uav_xy_m[b, axis] * params[TWO_OVER_AREA] - 1.0
+        k += 2
+        if params[OBSERVES_POSITIONS]:
+            for n in range(num_users):
+                for axis in range(2):
+                    obs_continuous[b, k] = users_xy_m[b, n, axis] * params[TWO_OVER_AREA] - 1.0
+                    k += 1
+        if params[OBSERVES_TIME]:
+            obs_continuous[b, k] = elapsed
 
 
 @_compiled
@@ -233,54 +256,34 @@ def actions_valid(channel_action, continuous_action, power_action, num_channels)
 
 
 @_compiled
-def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits,
-                step_count, fading, fading_db, fading_pos, params, obs_channel_size, obs_continuous_size):
-    """One slot of every copy (the dynamics of uav_marl.env's spec) for actions that passed actions_valid.
+def _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size):
+    """The arrays step_copies returns, allocated (used_channel zeroed: unscheduled unless set)."""
+    shape = (num_copies, num_users)
+    return (np.zeros(shape, np.int64), np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape),
+            np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape),
+            np.empty((num_copies, 2)), np.zeros(num_copies, np.bool_), np.zeros(num_copies, np.bool_),
+            np.zeros(num_copies, np.bool_), np.empty(num_copies), np.empty(num_copies), np.empty_like(cnr),
+            np.empty((num_copies, obs_channel_size), np.float32),
+            np.empty((num_copies, obs_continuous_size), np.float32))
 
-    Args:
-        channel_action: (B, N) int64 channels 0..M (0 = not scheduled).
-        continuous_action: (B, C) float64 normalised continuous action (clipped to [-1, 1] here).
-        power_action: (B, N) float64 power agent action ('triple'), (B, 0) otherwise.
-        cnr: (B, N, M) this slot's CNR, 1/W. uav_xy_m: (B, 2), users_xy_m: (B, N, 2), m.
-        remaining_bits: (B, N) bits. step_count: (B,) int64 slots so far (incremented in place).
-        fading, fading_db: (B, S, N, M) fading power gains and 10 log10 of them; fading_pos: (B,)
-            next slot, each < S (advanced).
-        params: kernel_params(...). obs_*_size: observation lengths.
 
-    Returns:
-        Per-user (B, N) arrays: channel used, power W, eta, rate bit/s, delivered bits, remaining
-        bits, quality, energy J, utility lambda Q - (1 - lambda) E and its weight in r_u (delivered / U
-        with per_bit, 1 with per_slot); the new UAV position (B, 2) m; (B,) out_of_area, terminated,
-        truncated; (B,) rewards of the channel and of the continuous agent; the next slot's CNR
-        (B, N, M); float32 observations of the channel and of the continuous agent.
-    """
-    num_copies, num_users = channel_action.shape
+@_compiled
+def _step_copy_range(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                     remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs):
+    """Copies first..end-1 of step_copies, written into ``outputs`` (a _step_outputs tuple). Every
+    copy is computed alone, so splitting the copies into ranges changes no number. Each part is a
+    loop over the range (helpers are called once per range, not per copy: a call updates the
+    reference count of each array it is passed with atomic instructions, which took a quarter of
+    the step's time when the helpers were called per copy)."""
+    (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, user_utility,
+     utility_weight, uav_after, out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr,
+     obs_channel, obs_continuous) = outputs
+    num_users = channel_action.shape[1]
     num_channels = cnr.shape[2]
-    used_channel = np.zeros((num_copies, num_users), np.int64)
-    power_w = np.empty((num_copies, num_users))
-    eta = np.empty((num_copies, num_users))
-    rate_bps = np.empty((num_copies, num_users))
-    delivered_bits = np.empty((num_copies, num_users))
-    remaining_after = np.empty((num_copies, num_users))
-    quality = np.empty((num_copies, num_users))
-    energy_j = np.empty((num_copies, num_users))
-    user_utility = np.empty((num_copies, num_users))
-    utility_weight = np.empty((num_copies, num_users))
-    uav_after = np.empty((num_copies, 2))
-    out_of_area = np.zeros(num_copies, np.bool_)
-    terminated = np.zeros(num_copies, np.bool_)
-    truncated = np.zeros(num_copies, np.bool_)
-    channel_reward = np.empty(num_copies)
-    continuous_reward = np.empty(num_copies)
-    next_cnr = np.empty_like(cnr)
-    obs_channel = np.empty((num_copies, obs_channel_size), np.float32)
-    obs_continuous = np.empty((num_copies, obs_continuous_size), np.float32)
-    received = np.empty(num_users)
-    sinr = np.empty(num_users)
-    order = np.empty(num_users, np.int64)
-    bucket_start = np.empty(num_channels + 2, np.int64)
+    received = np.empty(channel_action.shape)  # rows first..end-1 used
+    sinr = np.empty(channel_action.shape)
     power_source = int(params[POWER_SOURCE])
-    for b in range(num_copies):
+    for b in range(first, end):
         # Action mapping (decode_actions): [-1, 1] -> eta in [eta_min, 1], p in [0, P_max], move in m.
         for n in range(num_users):
             unit_eta = min(max(continuous_action[b, n], -1.0), 1.0)
@@ -296,13 +299,14 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
             if remaining_bits[b, n] > 0.0:
                 used_channel[b, n] = channel_action[b, n]
             c = used_channel[b, n]
-            received[n] = power_w[b, n] * cnr[b, n, c - 1] if c > 0 else 0.0
-        _noma_sinr_of_copy(power_w[b], received, used_channel[b], num_channels, order, bucket_start, sinr)
+            received[b, n] = power_w[b, n] * cnr[b, n, c - 1] if c > 0 else 0.0
+    _noma_sinr_of_copies(first, end, power_w, received, used_channel, num_channels, sinr)
+    for b in range(first, end):
         utility = 0.0
         all_delivered = True
         for n in range(num_users):
             # eq. (9), log2 x = ln x / ln 2 (ln is the cheaper call); unscheduled users have rate 0.
-            rate_bps[b, n] = params[BANDWIDTH_HZ] * (math.log(1.0 + sinr[n]) * INV_LN2) if sinr[n] > 0.0 else 0.0
+            rate_bps[b, n] = params[BANDWIDTH_HZ] * (math.log(1.0 + sinr[b, n]) * INV_LN2) if sinr[b, n] > 0.0 else 0.0
             delivered = min(rate_bps[b, n] * params[SLOT_S], remaining_bits[b, n])  # eq. (13)
             delivered_bits[b, n] = delivered
             remaining_after[b, n] = remaining_bits[b, n] - delivered
@@ -328,8 +332,50 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
         # eqs. (16), (19): time cost + utility, r_fail when T_max ends the mission with data left.
         channel_reward[b] = params[TIME_REWARD] + utility + params[FAIL_PENALTY] * truncated[b]
         continuous_reward[b] = channel_reward[b] + params[OUT_OF_AREA_PENALTY] * leaves
-        _next_slot_of_copy(b, fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after, step_count,
-                           params, next_cnr, obs_channel, obs_continuous)
-    return (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, user_utility,
-            utility_weight, uav_after, out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr,
-            obs_channel, obs_continuous)
+    observe_copies(np.arange(first, end), fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after,
+                   step_count, params, next_cnr, obs_channel, obs_continuous)
+
+
+@_compiled
+def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits,
+                step_count, fading, fading_db, fading_pos, params, obs_channel_size, obs_continuous_size):
+    """One slot of every copy (the dynamics of uav_marl.env's spec) for actions that passed actions_valid.
+
+    Args:
+        channel_action: (B, N) int64 channels 0..M (0 = not scheduled).
+        continuous_action: (B, C) float64 normalised continuous action (clipped to [-1, 1] here).
+        power_action: (B, N) float64 power agent action ('triple'), (B, 0) otherwise.
+        cnr: (B, N, M) this slot's CNR, 1/W. uav_xy_m: (B, 2), users_xy_m: (B, N, 2), m.
+        remaining_bits: (B, N) bits. step_count: (B,) int64 slots so far (incremented in place).
+        fading, fading_db: (B, S, N, M) fading power gains and 10 log10 of them; fading_pos: (B,)
+            next slot, each < S (advanced).
+        params: kernel_params(...). obs_*_size: observation lengths.
+
+    Returns:
+        Per-user (B, N) arrays: channel used, power W, eta, rate bit/s, delivered bits, remaining
+        bits, quality, energy J, utility lambda Q - (1 - lambda) E and its weight in r_u (delivered / U
+        with per_bit, 1 with per_slot); the new UAV position (B, 2) m; (B,) out_of_area, terminated,
+        truncated; (B,) rewards of the channel and of the continuous agent; the next slot's CNR
+        (B, N, M); float32 observations of the channel and of the continuous agent.
+    """
+    num_copies, num_users = channel_action.shape
+    outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
+    _step_copy_range(0, num_copies, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                     remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs)
+    return outputs
+
+
+@_compiled_parallel
+def step_copies_threaded(num_ranges, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                         remaining_bits, step_count, fading, fading_db, fading_pos, params, obs_channel_size,
+                         obs_continuous_size):
+    """step_copies with the copies split into ``num_ranges`` ranges stepped side by side on numba's
+    threads (at most ``num_ranges`` threads work). The same numbers as step_copies: each copy is
+    computed alone."""
+    num_copies, num_users = channel_action.shape
+    outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
+    for part in numba.prange(num_ranges):
+        _step_copy_range(part * num_copies // num_ranges, (part + 1) * num_copies // num_ranges, channel_action,
+                         continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits, step_count,
+                         fading, fading_db, fading_pos, params, outputs)
+    return outputs

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numba
 import numpy as np
 from gymnasium import spaces
 
@@ -135,15 +136,29 @@ class UAVSemComVector:
             paired evaluation) a finished copy keeps stepping until ``reset`` (it has no data left
             and pays the time penalty); callers mask finished copies out.
         engine: 'kernel' (compiled, the default) or 'reference' (numpy, uav_marl.physics).
+        num_threads: threads of the kernel engine's step and fading draws, in [1, numba's
+            ``NUMBA_NUM_THREADS``, by default the number of cores]. With more than 1 the copies are
+            split into that many ranges stepped side by side on numba's threading layer; each copy is
+            still computed alone from its own generator, so every number is the same as with 1. It
+            pays from a few hundred copies on; the first threaded step of a process also builds a
+            numba list of the generators (about 0.5 s). Mind numba's threading layers when the
+            process forks afterwards (GNU OpenMP is not fork-safe; ``NUMBA_THREADING_LAYER``).
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | Mapping | None = None,
-                 autoreset: bool = True, engine: str = "kernel") -> None:
+                 autoreset: bool = True, engine: str = "kernel", num_threads: int = 1) -> None:
         if not _is_integer(num_envs) or num_envs < 1:
             raise ValueError(f"num_envs: expected an integer in [1, inf), got {num_envs!r}")
         if engine not in ENGINES:
             raise ValueError(f"engine: {engine!r} is not allowed; expected one of {', '.join(ENGINES)}")
+        if not _is_integer(num_threads) or not 1 <= num_threads <= kernel.MAX_THREADS:
+            raise ValueError(f"num_threads: expected an integer in [1, {kernel.MAX_THREADS}] (numba's "
+                             f"NUMBA_NUM_THREADS), got {num_threads!r}")
+        if num_threads > 1 and engine != "kernel":
+            raise ValueError(f"num_threads: the {engine!r} engine runs on 1 thread, got {num_threads}; threads "
+                             f"need engine='kernel'")
         self.engine = engine
+        self.num_threads = int(num_threads)
         if isinstance(config, Mapping):  # as the ParallelEnv takes it: EnvConfig fields, validated
             config = from_mapping(EnvConfig, config)
         elif config is not None and not isinstance(config, EnvConfig):
@@ -178,6 +193,7 @@ class UAVSemComVector:
         self.step_count = np.zeros(b, dtype=np.int64)
         self.cnr = np.zeros((b, n, self._m))
         self._rngs: list[np.random.Generator] = []
+        self._threads_rngs: Any = None  # numba.typed.List of self._rngs, built by the first threaded draw
         self._fading_slots = fading_block_slots(n, self._m)
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
@@ -225,7 +241,7 @@ class UAVSemComVector:
     def _seed(self, seed: int | Sequence[int] | None) -> None:
         if seed is None:
             root = np.random.SeedSequence()
-            self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
+            self._set_rngs([np.random.default_rng(s) for s in root.spawn(self.num_envs)])
         else:
             given = [seed] if np.isscalar(seed) else list(seed)
             if not all(_is_integer(s) and s >= 0 for s in given):
@@ -234,8 +250,17 @@ class UAVSemComVector:
             seeds = [seed + i for i in range(self.num_envs)] if np.isscalar(seed) else given
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: expected {self.num_envs} seeds (num_envs), got {len(seeds)}")
-            self._rngs = [np.random.default_rng(s) for s in seeds]
+            self._set_rngs([np.random.default_rng(s) for s in seeds])
         self._fading_pos[:] = self._fading_slots
+
+    def _set_rngs(self, rngs: list[np.random.Generator]) -> None:
+        self._rngs = rngs
+        self._threads_rngs = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle and deepcopy without the numba list of the generators (it cannot be pickled; the
+        copy builds its own from its generators when it needs one)."""
+        return {**self.__dict__, "_threads_rngs": None}
 
     def _reset_copies(self, idx: np.ndarray) -> None:
         cfg = self.config
@@ -273,9 +298,15 @@ class UAVSemComVector:
     def _refill_fading(self, idx: np.ndarray) -> None:
         """Draw a new fading block for the copies of ``idx`` that have used up theirs."""
         slots = self._fading_slots
-        if self._fading_pos[idx].max() >= slots:
-            spent = idx[self._fading_pos[idx] >= slots]
-            if self.engine == "kernel":
+        positions = self._fading_pos if idx is self._all else self._fading_pos[idx]
+        if positions.max() >= slots:
+            spent = idx[positions >= slots]
+            if self.num_threads > 1 and len(spent) > 1:
+                if self._threads_rngs is None:
+                    self._threads_rngs = numba.typed.List(self._rngs)
+                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._threads_rngs, spent,
+                                                       self._los_amplitude, self._scatter_scale, self._fading)
+            elif self.engine == "kernel":
                 for i in spent:
                     kernel.draw_power_gain_block(self._rngs[i], self._los_amplitude, self._scatter_scale,
                                                  self._fading[i])
@@ -287,8 +318,14 @@ class UAVSemComVector:
             self._update_fading_db(spent)
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
+        # Block by block, in place: gathering all the blocks at once (15 MiB at B = 1024) spills the
+        # caches and took 4 times as long. numpy's log10 for the kernel engine too: numba's differs
+        # in the last bit for about 1 value in 5, which would move some observations by a float32 step.
         with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
-            self._fading_db[idx] = 10.0 * np.log10(self._fading[idx])
+            for i in idx:
+                block_db = self._fading_db[i]
+                np.log10(self._fading[i], out=block_db)
+                np.multiply(block_db, 10.0, out=block_db)
 
     def _draw_cnr(self, idx: np.ndarray) -> None:
         """Next slot's fading for copies ``idx`` (refilled) and their CNR at the current UAV position."""
@@ -442,9 +479,13 @@ class UAVSemComVector:
         if not kernel.actions_valid(channel, continuous, power, self._m):
             self._raise_action_error(actions)
         self._refill_fading(self._all)
-        out = kernel.step_copies(channel, continuous, power, self.cnr, self.uav_xy_m, self.users_xy_m,
-                                 self.remaining_bits, self.step_count, self._fading, self._fading_db, self._fading_pos,
-                                 self._kernel_params, self._obs_channel_size, self._obs_continuous_size)
+        state = (channel, continuous, power, self.cnr, self.uav_xy_m, self.users_xy_m, self.remaining_bits,
+                 self.step_count, self._fading, self._fading_db, self._fading_pos, self._kernel_params,
+                 self._obs_channel_size, self._obs_continuous_size)
+        if self.num_threads > 1:
+            out = kernel.step_copies_threaded(self.num_threads, *state)
+        else:
+            out = kernel.step_copies(*state)
         self.remaining_bits, self.uav_xy_m, self.cnr = out[5], out[10], out[16]
         return out[:16], self._observation_dict(out[17], out[18])
 
@@ -567,6 +608,6 @@ class UAVSemComVector:
             rngs.append(rng)
         if len(rngs) != self.num_envs:
             raise ValueError(f"set_state: {len(rngs)} generator states for {self.num_envs} copies")
-        self._rngs = rngs
+        self._set_rngs(rngs)
         self._needs_reset = bool(state["needs_reset"])
         self._update_fading_db(self._all)
