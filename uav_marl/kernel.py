@@ -24,6 +24,9 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
@@ -40,6 +43,11 @@ POWER_FROM_POWER_AGENT = 2  # 'triple': the power agent's action
  MAX_STEPS, PER_BIT_UTILITY, POWER_SOURCE, CNR_OBS_SCALE, CNR_OBS_OFFSET, OBSERVES_POSITIONS,
  OBSERVES_TIME, NUM_PARAMS) = range(33)
 INV_LN2 = 1.0 / math.log(2.0)
+# Copies whose fading slot observe_copies asks the memory for ahead of use: the slots of 1024 copies
+# lie a block apart (15 KiB at N = 5, M = 3), beyond what the hardware prefetcher follows, and
+# waiting on them took a fifth of the step. 4 was the best of 2, 4 and 8 (benchmarked).
+PREFETCH_COPIES_AHEAD = 4
+CACHE_LINE_BYTES = 64
 MAX_THREADS = numba.config.NUMBA_NUM_THREADS  # the most threads numba.set_num_threads accepts
 INV_LN10 = 1.0 / math.log(10.0)
 
@@ -134,6 +142,28 @@ def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, sca
             draw_power_gain_block(rngs[copy], los_amplitude, scatter_scale, fading[copy])
 
 
+@intrinsic
+def _prefetch(typingctx, address):
+    """LLVM's prefetch hint (read, keep in all cache levels) for the byte at ``address``: no effect
+    on any value, and no fault whatever the address."""
+    def codegen(context, builder, signature, args):
+        byte_pointer = ir.PointerType(ir.IntType(8))
+        int32 = ir.IntType(32)
+        prefetch = builder.module.declare_intrinsic(
+            "llvm.prefetch", fnty=ir.FunctionType(ir.VoidType(), [byte_pointer, int32, int32, int32]))
+        builder.call(prefetch, [builder.inttoptr(args[0], byte_pointer), int32(0), int32(3), int32(1)])
+        return context.get_dummy_value()
+    return types.void(types.uintp), codegen
+
+
+@_compiled_inline
+def _prefetch_slot(gains_address, decibels_address, offset_bytes, slot_bytes):
+    """Prefetch one slot of a copy's fading block and of its dB block (byte offset into both)."""
+    for line in range(0, slot_bytes + CACHE_LINE_BYTES - 1, CACHE_LINE_BYTES):
+        _prefetch(gains_address + offset_bytes + line)
+        _prefetch(decibels_address + offset_bytes + line)
+
+
 @_compiled_inline
 def _decoded_before(power_a: float, received_a: float, power_b: float, received_b: float) -> bool:
     """SIC order of eq. (8): higher transmit power first, then higher received power (then lower index)."""
@@ -204,7 +234,18 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
     ``copies`` written.
     """
     num_users, num_channels = cnr.shape[1], cnr.shape[2]
-    for b in copies:
+    slot_bytes = num_users * num_channels * fading.itemsize
+    block_bytes = fading.shape[1] * slot_bytes
+    gains_address, decibels_address = fading.ctypes.data, fading_db.ctypes.data
+    for i in range(min(PREFETCH_COPIES_AHEAD, copies.shape[0])):
+        _prefetch_slot(gains_address, decibels_address, copies[i] * block_bytes + fading_pos[copies[i]] * slot_bytes,
+                       slot_bytes)
+    for i in range(copies.shape[0]):
+        if i + PREFETCH_COPIES_AHEAD < copies.shape[0]:
+            ahead = copies[i + PREFETCH_COPIES_AHEAD]
+            _prefetch_slot(gains_address, decibels_address, ahead * block_bytes + fading_pos[ahead] * slot_bytes,
+                           slot_bytes)
+        b = copies[i]
         slot = fading_pos[b]
         fading_pos[b] = slot + 1
         k = num_users
@@ -241,18 +282,16 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
 @_compiled
 def actions_valid(channel_action, continuous_action, power_action, num_channels):
     """Whether every channel lies in 0..M and every continuous value is finite (what decode_actions
-    checks beyond shapes and dtypes); arrays as in step_copies."""
-    for b in range(channel_action.shape[0]):
-        for n in range(channel_action.shape[1]):
-            if channel_action[b, n] < 0 or channel_action[b, n] > num_channels:
-                return False
-        for j in range(continuous_action.shape[1]):
-            if not math.isfinite(continuous_action[b, j]):
-                return False
-        for j in range(power_action.shape[1]):
-            if not math.isfinite(power_action[b, j]):
-                return False
-    return True
+    checks beyond shapes and dtypes); C-contiguous arrays as in step_copies. Branch-free, so that
+    the loops run on vector instructions."""
+    invalid = 0
+    channels = channel_action.reshape(-1)
+    for i in range(channels.size):
+        invalid |= (channels[i] < 0) | (channels[i] > num_channels)
+    for values in (continuous_action.reshape(-1), power_action.reshape(-1)):
+        for i in range(values.size):
+            invalid |= ~(np.abs(values[i]) < np.inf)  # NaN compares False
+    return invalid == 0
 
 
 @_compiled

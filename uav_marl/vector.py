@@ -321,6 +321,7 @@ class UAVSemComVector:
         # Block by block, in place: gathering all the blocks at once (15 MiB at B = 1024) spills the
         # caches and took 4 times as long. numpy's log10 for the kernel engine too: numba's differs
         # in the last bit for about 1 value in 5, which would move some observations by a float32 step.
+        # (Sharing the blocks among Python threads gained nothing measurable.)
         with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
             for i in idx:
                 block_db = self._fading_db[i]
