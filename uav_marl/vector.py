@@ -140,9 +140,12 @@ class UAVSemComVector:
             ``NUMBA_NUM_THREADS``, by default the number of cores]. With more than 1 the copies are
             split into that many ranges stepped side by side on numba's threading layer; each copy is
             still computed alone from its own generator, so every number is the same as with 1. It
-            pays from a few hundred copies on; the first threaded step of a process also builds a
-            numba list of the generators (about 0.5 s). Mind numba's threading layers when the
-            process forks afterwards (GNU OpenMP is not fork-safe; ``NUMBA_THREADING_LAYER``).
+            pays from a few hundred copies on (docs/performance.md); the first threaded step of a
+            process also builds a numba list of the generators (about 0.5 s). numba's threading
+            layer sets the limits: with its ``omp`` layer (GNU OpenMP, what a pip install on Linux
+            uses without TBB) a process forked after a threaded step is terminated by numba if it
+            steps threaded (use the spawn start method there, or ``NUMBA_THREADING_LAYER=tbb``;
+            ``workqueue`` forks safely but was slower than one thread here).
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | Mapping | None = None,
@@ -319,9 +322,8 @@ class UAVSemComVector:
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
         # Block by block, in place: gathering all the blocks at once (15 MiB at B = 1024) spills the
-        # caches and took 4 times as long. numpy's log10 for the kernel engine too: numba's differs
+        # caches and took 2.7 times as long. numpy's log10 for the kernel engine too: numba's differs
         # in the last bit for about 1 value in 5, which would move some observations by a float32 step.
-        # (Sharing the blocks among Python threads gained nothing measurable.)
         with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
             for i in idx:
                 block_db = self._fading_db[i]
