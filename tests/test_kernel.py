@@ -163,7 +163,26 @@ def test_actions_of_any_layout_and_dtype_use_the_compiled_signature():
               "power_agent": np.asfortranarray(wide[:, :5])})
     sim.step({"channel_agent": channel.astype(np.float64), "continuous_agent": wide[:, 1:8],
               "power_agent": np.broadcast_to(wide[0, :5], (4, 5))})
+    for fortran_channel in (np.asfortranarray(channel, np.float32), np.asfortranarray(channel, np.int64)):
+        sim.step({"channel_agent": fortran_channel, "continuous_agent": np.asfortranarray(wide[:, :7]),
+                  "power_agent": wide[:, :5]})
     assert len(kernel.step_copies.signatures) == 1 and len(kernel.actions_valid.signatures) == 1
+
+
+def test_a_snapshot_in_fortran_order_restores_the_same_episodes():
+    """set_state copies the arrays into C order (the kernels read a copy's fading block as one run):
+    a snapshot whose arrays are Fortran-ordered continues exactly as the original, past a refill."""
+    cfg = EnvConfig(num_users=64, num_channels=16)  # 16 slots a fading block
+    original, restored = UAVSemComVector(3, "hybrid", cfg), UAVSemComVector(3, "hybrid", cfg)
+    original.reset(seed=5)
+    restored.reset(seed=9)
+    state = original.get_state()
+    restored.set_state({key: np.asfortranarray(value) if isinstance(value, np.ndarray) else value
+                        for key, value in state.items()})
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        actions = random_actions(original, rng)
+        np.testing.assert_array_equal(restored.step(actions)[4]["cnr"], original.step(actions)[4]["cnr"])
 
 
 def test_engine_is_checked():

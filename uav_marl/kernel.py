@@ -308,9 +308,10 @@ def _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_s
 
 @_compiled
 def _step_copy_range(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
-                     remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs):
-    """Copies first..end-1 of step_copies, written into ``outputs`` (a _step_outputs tuple). Every
-    copy is computed alone, so splitting the copies into ranges changes no number. Each part is a
+                     remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs, received, sinr):
+    """Copies first..end-1 of step_copies, written into ``outputs`` (a _step_outputs tuple); received
+    and sinr: (B, N) scratch, rows first..end-1 used. Every copy is computed alone, so splitting the
+    copies into ranges changes no number. Each part is a
     loop over the range (helpers are called once per range, not per copy: a call updates the
     reference count of each array it is passed with atomic instructions, which took a quarter of
     the step's time when the helpers were called per copy)."""
@@ -319,8 +320,6 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
      obs_channel, obs_continuous) = outputs
     num_users = channel_action.shape[1]
     num_channels = cnr.shape[2]
-    received = np.empty(channel_action.shape)  # rows first..end-1 used
-    sinr = np.empty(channel_action.shape)
     power_source = int(params[POWER_SOURCE])
     for b in range(first, end):
         # Action mapping (decode_actions): [-1, 1] -> eta in [eta_min, 1], p in [0, P_max], move in m.
@@ -400,7 +399,8 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
     num_copies, num_users = channel_action.shape
     outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
     _step_copy_range(0, num_copies, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
-                     remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs)
+                     remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs,
+                     np.empty(channel_action.shape), np.empty(channel_action.shape))
     return outputs
 
 
@@ -413,8 +413,9 @@ def step_copies_threaded(num_ranges, channel_action, continuous_action, power_ac
     computed alone."""
     num_copies, num_users = channel_action.shape
     outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
+    received, sinr = np.empty(channel_action.shape), np.empty(channel_action.shape)  # shared: rows per range
     for part in numba.prange(num_ranges):
         _step_copy_range(part * num_copies // num_ranges, (part + 1) * num_copies // num_ranges, channel_action,
                          continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits, step_count,
-                         fading, fading_db, fading_pos, params, outputs)
+                         fading, fading_db, fading_pos, params, outputs, received, sinr)
     return outputs

@@ -140,12 +140,14 @@ class UAVSemComVector:
             ``NUMBA_NUM_THREADS``, by default the number of cores]. With more than 1 the copies are
             split into that many ranges stepped side by side on numba's threading layer; each copy is
             still computed alone from its own generator, so every number is the same as with 1. It
-            pays from a few hundred copies on (docs/performance.md); the first threaded step of a
-            process also builds a numba list of the generators (about 0.5 s). numba's threading
-            layer sets the limits: with its ``omp`` layer (GNU OpenMP, what a pip install on Linux
-            uses without TBB) a process forked after a threaded step is terminated by numba if it
-            steps threaded (use the spawn start method there, or ``NUMBA_THREADING_LAYER=tbb``;
-            ``workqueue`` forks safely but was slower than one thread here).
+            pays from some tens of copies on and costs at B = 1 (docs/performance.md). The first
+            refill of several copies (in ``reset``, and again after ``reset(seed=...)`` or
+            ``set_state``) builds a numba list of the generators: about 0.5 s the first time in a
+            process, then about 10 ms per 1024 copies. numba's threading layer sets the limits:
+            with its ``omp`` layer (GNU OpenMP, what a pip install on Linux uses without TBB) a
+            process forked after a threaded step is terminated by numba if it steps threaded (use
+            the spawn start method there, or ``NUMBA_THREADING_LAYER=tbb``; ``workqueue`` forks
+            safely but was slower than one thread here).
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | Mapping | None = None,
@@ -470,8 +472,9 @@ class UAVSemComVector:
         channel = self._batched(CHANNEL_AGENT, actions[CHANNEL_AGENT], self._act_spaces[CHANNEL_AGENT].shape)
         if self._joint_channel or channel.dtype.kind == "f":
             channel = self._decode_channel(channel)
-        else:  # the kernel checks the range
-            channel = self._kernel_input(channel, np.int64)
+        # Integer channels are range-checked by kernel.actions_valid; decoded ones keep the input's
+        # memory order, which the kernels' single signature does not take.
+        channel = self._kernel_input(channel, np.int64)
         continuous = self._kernel_input(self._batched(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT],
                                                       self._act_spaces[CONTINUOUS_AGENT].shape), np.float64)
         if self.layout == "triple":
@@ -603,7 +606,8 @@ class UAVSemComVector:
             value = np.asarray(state[name])
             if value.shape != current.shape:
                 raise ValueError(f"set_state: {name} has shape {value.shape}; expected {current.shape}")
-            setattr(self, name, value.astype(current.dtype, copy=True))
+            # C order: the kernels read each copy's fading block as one contiguous run.
+            setattr(self, name, np.array(value, dtype=current.dtype, order="C", copy=True))
         rngs = []
         for rng_state in state["rng_states"]:
             rng = np.random.default_rng()
