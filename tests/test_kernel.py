@@ -113,7 +113,7 @@ def test_kernel_matches_reference(layout, num_users, num_channels):
 @pytest.mark.parametrize("k_factor", [0.0, 10.0, 1e4])
 def test_fading_block_is_the_references_draw(k_factor):
     """kernel.draw_power_gain_block takes from the generator exactly what physics.rician_power_gain
-    takes and gives the same |g|^2 bit for bit: 1.2M normals per K, so that the ziggurat's rare
+    takes and gives the same |g|^2 bit for bit: 0.73M normals per K, so that the ziggurat's rare
     branches (the wedge and the tail, which call exp and log) are met too."""
     from uav_marl import kernel, physics
 
