@@ -117,7 +117,7 @@ def test_fading_block_is_the_references_draw(k_factor):
     branches (the wedge and the tail, which call exp and log) are met too."""
     from uav_marl import kernel, physics
 
-    los, scatter = np.sqrt(k_factor / (k_factor + 1.0)), np.sqrt(0.5 / (k_factor + 1.0))
+    los, scatter = physics.rician_amplitudes(k_factor)
     for seed, shape in enumerate([(128, 5, 3), (16, 64, 16), (1, 1, 1), (128, 1, 16)]):
         drawn, expected = np.random.default_rng(seed), np.random.default_rng(seed)
         for _ in range(18):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,18 +18,11 @@ from uav_marl import EnvConfig, UAVSemComVector, kernel
 THREADED_SCRIPT = r"""
 import copy
 import pickle
+import sys
 import numpy as np
 from uav_marl import EnvConfig, UAVSemComVector, kernel
-
-def actions(sim, rng):
-    out = {}
-    for agent in sim.agents:
-        space = sim.action_space(agent)
-        if hasattr(space, "nvec"):
-            out[agent] = rng.integers(0, space.nvec, (sim.num_envs, len(space.nvec)))
-        else:
-            out[agent] = rng.uniform(-1.2, 1.2, (sim.num_envs, *space.shape)).astype(np.float32)
-    return out
+sys.path.insert(0, sys.argv[1])
+from test_kernel import random_actions
 
 def same(a, b, where):
     if isinstance(a, dict):
@@ -55,7 +49,7 @@ for layout, options, copies in cases:
         if slot == 150:  # a restored snapshot (new generators) and a copy go on the same way
             threaded.set_state(serial.get_state())
             threaded = pickle.loads(pickle.dumps(copy.deepcopy(threaded)))
-        step = actions(serial, rng)
+        step = random_actions(serial, rng)
         same(threaded.step(step), serial.step(step), f"{layout} slot {slot}")
     same(threaded.get_state(), serial.get_state(), f"{layout} state")
 assert len(kernel.step_copies_threaded.signatures) == 1
@@ -70,8 +64,8 @@ def test_threaded_simulator_gives_the_numbers_of_one_thread():
     evenly, and set_state, deepcopy and pickle in the middle: observations, rewards, episode ends,
     every info array and the final state equal those of num_threads=1, bit for bit."""
     env = {**os.environ, "NUMBA_NUM_THREADS": "2"}
-    done = subprocess.run([sys.executable, "-c", THREADED_SCRIPT], capture_output=True, text=True, timeout=600,
-                          env=env)
+    done = subprocess.run([sys.executable, "-c", THREADED_SCRIPT, str(Path(__file__).parent)], capture_output=True,
+                          text=True, timeout=600, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "threaded runs identical" in done.stdout
 

@@ -43,13 +43,13 @@ POWER_FROM_POWER_AGENT = 2  # 'triple': the power agent's action
  MAX_STEPS, PER_BIT_UTILITY, POWER_SOURCE, CNR_OBS_SCALE, CNR_OBS_OFFSET, OBSERVES_POSITIONS,
  OBSERVES_TIME, NUM_PARAMS) = range(33)
 INV_LN2 = 1.0 / math.log(2.0)
+INV_LN10 = 1.0 / math.log(10.0)
 # Copies whose fading slot observe_copies asks the memory for ahead of use: the slots of 1024 copies
 # lie a block apart (15 KiB at N = 5, M = 3), beyond what the hardware prefetcher follows, and
 # waiting on them took a fifth of the step. 4 was the best of 2, 4 and 8 (benchmarked).
 PREFETCH_COPIES_AHEAD = 4
 CACHE_LINE_BYTES = 64
-MAX_THREADS = numba.config.NUMBA_NUM_THREADS  # the most threads numba.set_num_threads accepts
-INV_LN10 = 1.0 / math.log(10.0)
+MAX_THREADS = numba.config.NUMBA_NUM_THREADS  # the size of numba's thread pool
 
 
 def _compiled(function, **options):
@@ -66,9 +66,9 @@ def _compiled_parallel(function):
 
 
 def _compiled_inline(function):
-    """For the per-copy helpers, inlined into their callers by numba: a call of a compiled function
-    updates the reference count of every array it is passed, twice, with atomic instructions, which
-    took a sixth of the step's time (and contends between threads)."""
+    """For the small scalar helpers called inside the per-copy loops, inlined there by numba so that
+    no call is made per copy or per user. (Helpers that take arrays are called once per range of
+    copies instead: a call updates the reference count of every array it is passed, atomically.)"""
     return _compiled(function, inline="always")
 
 
@@ -115,8 +115,8 @@ def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
     after, of ``physics.rician_power_gain(rng, block.shape, K)`` (2 normals per value, all the x's of
     the block before all its y's), in about half numpy's time per normal.
 
-    rng: numpy Generator. los_amplitude: sqrt(K / (K + 1)); scatter_scale: sqrt(1 / (2 (K + 1))),
-    both as numpy computes them. block: C-contiguous float64 array of any shape (written).
+    rng: numpy Generator. los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
+    block: C-contiguous float64 array of any shape (written).
     """
     values = block.reshape(-1)
     for j in range(values.size):
@@ -311,10 +311,10 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
                      remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs, received, sinr):
     """Copies first..end-1 of step_copies, written into ``outputs`` (a _step_outputs tuple); received
     and sinr: (B, N) scratch, rows first..end-1 used. Every copy is computed alone, so splitting the
-    copies into ranges changes no number. Each part is a
-    loop over the range (helpers are called once per range, not per copy: a call updates the
-    reference count of each array it is passed with atomic instructions, which took a quarter of
-    the step's time when the helpers were called per copy)."""
+    copies into ranges changes no number. Each part is a loop over the range, and the helpers are
+    called once per range, not per copy: a call updates the reference count of each array it is
+    passed with atomic instructions, which took a quarter of the step's time when the helpers were
+    called per copy."""
     (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, user_utility,
      utility_weight, uav_after, out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr,
      obs_channel, obs_continuous) = outputs

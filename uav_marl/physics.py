@@ -16,6 +16,7 @@ __all__ = [
     "distance_m",
     "large_scale_gain",
     "rician_fading",
+    "rician_amplitudes",
     "rician_power_gain",
     "channel_to_noise_ratio",
     "noma_sinr",
@@ -80,6 +81,14 @@ def rician_fading(rng: np.random.Generator, shape: tuple[int, ...], k_factor: fl
     return los + nlos
 
 
+def rician_amplitudes(k_factor: float) -> tuple[float, float]:
+    """The two amplitudes of eq. (5)'s power gain as :func:`rician_power_gain` draws it: the LoS
+    amplitude sqrt(K / (K + 1)) and the scale sqrt(1 / (2 (K + 1))) of each real normal of the
+    scattered term. k_factor: K, Rician factor (linear, >= 0)."""
+    k = float(k_factor)
+    return float(np.sqrt(k / (k + 1.0))), float(np.sqrt(0.5 / (k + 1.0)))
+
+
 def rician_power_gain(rng: np.random.Generator, shape: tuple[int, ...], k_factor: float) -> np.ndarray:
     """|g|^2 of eq. (5) drawn directly: the same distribution as ``abs(rician_fading(...))**2``.
 
@@ -95,10 +104,10 @@ def rician_power_gain(rng: np.random.Generator, shape: tuple[int, ...], k_factor
     Returns:
         float64 array of ``shape``, the fading power gain (mean 1).
     """
-    k = float(k_factor)
+    los_amplitude, scatter_scale = rician_amplitudes(k_factor)
     xy = rng.standard_normal(size=(2, *shape))
-    xy *= np.sqrt(0.5 / (k + 1.0))
-    xy[0] += np.sqrt(k / (k + 1.0))
+    xy *= scatter_scale
+    xy[0] += los_amplitude
     xy *= xy
     return xy[0] + xy[1]
 

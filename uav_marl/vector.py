@@ -203,9 +203,7 @@ class UAVSemComVector:
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
         self._fading_pos = np.full(b, self._fading_slots, dtype=np.int64)
-        # The two constants of physics.rician_power_gain, computed as it computes them.
-        k = float(cfg.rician_k)
-        self._los_amplitude, self._scatter_scale = float(np.sqrt(k / (k + 1.0))), float(np.sqrt(0.5 / (k + 1.0)))
+        self._los_amplitude, self._scatter_scale = physics.rician_amplitudes(cfg.rician_k)
         self._all = np.arange(b)
         self._no_power_action = np.zeros((b, 0))
         self._needs_reset = True
