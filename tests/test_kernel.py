@@ -111,20 +111,59 @@ def test_kernel_matches_reference(layout, num_users, num_channels):
 
 
 @pytest.mark.parametrize("k_factor", [0.0, 10.0, 1e4])
-def test_fading_block_is_the_references_draw(k_factor):
-    """kernel.draw_power_gain_block takes from the generator exactly what physics.rician_power_gain
-    takes and gives the same |g|^2 bit for bit: 0.73M normals per K, so that the ziggurat's rare
-    branches (the wedge and the tail, which call exp and log) are met too."""
+def test_fading_blocks_are_the_references_draw(k_factor):
+    """kernel.draw_power_gain_blocks takes from each copy's generator exactly what
+    physics.rician_power_gain takes and gives the same |g|^2 bit for bit: 0.73M normals per K, so that
+    the ziggurat's rare branches (the wedge and the tail, which call exp and log) are met too. Three of
+    four copies are drawn (a pair and one alone); the fourth's block and generator are left as they were."""
     from uav_marl import kernel, physics
 
     los, scatter = physics.rician_amplitudes(k_factor)
+    drawn_copies = np.array([2, 0, 3])
     for seed, shape in enumerate([(128, 5, 3), (16, 64, 16), (1, 1, 1), (128, 1, 16)]):
-        drawn, expected = np.random.default_rng(seed), np.random.default_rng(seed)
-        for _ in range(18):
-            block = np.empty(shape)
-            kernel.draw_power_gain_block(drawn, los, scatter, block)
-            np.testing.assert_array_equal(block, physics.rician_power_gain(expected, shape, k_factor))
-        assert drawn.bit_generator.state == expected.bit_generator.state
+        drawn = [np.random.default_rng([seed, copy]) for copy in range(4)]
+        expected = [np.random.default_rng([seed, copy]) for copy in range(4)]
+        addresses = np.array([kernel.pcg64_state_address(rng) for rng in drawn], np.uint64)
+        fading = np.full((4, *shape), -1.0)
+        for _ in range(6):
+            kernel.draw_power_gain_blocks(addresses, drawn_copies, 0, 3, los, scatter, fading)
+            for copy in drawn_copies:
+                np.testing.assert_array_equal(fading[copy], physics.rician_power_gain(expected[copy], shape, k_factor))
+        assert np.all(fading[1] == -1.0)
+        assert [rng.bit_generator.state for rng in drawn] == [rng.bit_generator.state for rng in expected]
+
+
+def test_fading_draws_refuse_other_bit_generators():
+    """The compiled draws run numpy's PCG64 on the generator's state, so no other bit generator is
+    taken (their states would be read as PCG64's)."""
+    from uav_marl import kernel
+
+    for bit_generator in (np.random.MT19937(0), np.random.PCG64DXSM(0), np.random.Philox(0)):
+        name = type(bit_generator).__name__
+        with pytest.raises(TypeError, match=f"expected a Generator on numpy's PCG64.*got {name}"):
+            kernel.pcg64_state_address(np.random.Generator(bit_generator))
+
+
+@pytest.mark.parametrize("duplicate", ["deepcopy", "pickle"])
+def test_a_copied_simulator_draws_from_its_own_generators(duplicate):
+    """The fading draws advance generators through their addresses: a deep or pickled copy takes
+    those of its own generators. The original's 40 slots (blocks of 16 slots at N = 64, M = 16:
+    refills) leave the copy's generators as they were, and the copy then steps as the original did."""
+    import copy
+    import pickle
+
+    sim = UAVSemComVector(3, "hybrid", EnvConfig(num_users=64, num_channels=16))
+    sim.reset(seed=4)
+    twin = copy.deepcopy(sim) if duplicate == "deepcopy" else pickle.loads(pickle.dumps(sim))
+    twin_start = [rng.bit_generator.state for rng in twin._rngs]
+    rng = np.random.default_rng(1)
+    slots = [random_actions(sim, rng) for _ in range(40)]
+    steps = [sim.step(actions) for actions in slots]
+    assert [rng.bit_generator.state for rng in twin._rngs] == twin_start
+    assert [rng.bit_generator.state for rng in sim._rngs] != twin_start
+    for slot, (actions, expected) in enumerate(zip(slots, steps, strict=True)):
+        assert_same_slot(expected, twin.step(actions), f"slot {slot}")
+    assert [rng.bit_generator.state for rng in twin._rngs] == [rng.bit_generator.state for rng in sim._rngs]
 
 
 @pytest.mark.parametrize("num_users, num_channels", [(64, 16), (3, 2)])

@@ -10,10 +10,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from uav_marl import EnvConfig, UAVSemComVector, kernel
+from uav_marl import UAVSemComVector, kernel
 
 THREADED_SCRIPT = r"""
 import copy
@@ -79,14 +78,3 @@ def test_num_threads_outside_its_range_is_refused(num_threads):
 def test_threads_need_the_kernel_engine():
     with pytest.raises(ValueError, match="num_threads: the 'reference' engine runs on 1 thread"):
         UAVSemComVector(4, engine="reference", num_threads=2)
-
-
-def test_one_thread_never_builds_the_numba_list_of_generators():
-    """The default path: per-copy draws, no numba list (building one compiles for about 0.5 s)."""
-    sim = UAVSemComVector(3, config=EnvConfig(num_users=64, num_channels=16))
-    sim.reset(seed=0)
-    spaces = {agent: sim.action_space(agent) for agent in sim.agents}
-    zeros = {agent: np.zeros((3, *space.shape), space.dtype) for agent, space in spaces.items()}
-    for _ in range(20):  # past a refill (16 slots a block)
-        sim.step(zeros)
-    assert sim._threads_rngs is None

@@ -9,9 +9,10 @@ observations. ``uav_marl.physics`` stays the readable reference of every equatio
 ``tests/test_kernel.py`` checks that both give the same numbers.
 
 Randomness: each copy's Rician fading is drawn in blocks (``UAVSemComVector._refill_fading``) from
-the copy's own numpy generator by :func:`draw_power_gain_block`, which takes the same normals from it
-as ``physics.rician_power_gain`` (numba's ``Generator.standard_normal`` is numpy's algorithm on the
-same bit generator) and gives the same numbers; the step kernels only read the block.
+the copy's own numpy generator by :func:`draw_power_gain_blocks`, which runs numpy's PCG64 and its
+standard-normal ziggurat compiled here on the generator's own state: the same normals, in the same
+order, as ``physics.rician_power_gain`` takes, hence the same numbers and generator states; the step
+kernels only read the block.
 
 Kernels are compiled on first use and cached on disk: in ``NUMBA_CACHE_DIR`` when it is set, else
 next to this file, else (read-only install) in numba's per-user cache directory; where no location
@@ -20,6 +21,7 @@ is writable they are compiled again in every process.
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numba
@@ -27,6 +29,7 @@ import numpy as np
 from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic
+from numba.np.random import _constants as ziggurat  # numpy's ziggurat tables, which numpy does not export
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
@@ -109,37 +112,183 @@ def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cn
     return params
 
 
-@_compiled
-def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
-    """Fill ``block`` with |g|^2 of eq. (5) drawn from ``rng``: the numbers, and the generator state
-    after, of ``physics.rician_power_gain(rng, block.shape, K)`` (2 normals per value, all the x's of
-    the block before all its y's), in about half numpy's time per normal.
+def pcg64_state_address(rng: np.random.Generator) -> int:
+    """The address of ``rng``'s PCG64 state (the 128-bit state and increment, in numpy's memory),
+    which the fading draws read and advance in place. The generator must outlive every use.
 
-    rng: numpy Generator. los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
-    block: C-contiguous float64 array of any shape (written).
+    TypeError for a generator on another bit generator; RuntimeError where numpy's PCG64 keeps its
+    state in a layout this module does not know (``engine="reference"`` works there).
     """
-    values = block.reshape(-1)
-    for j in range(values.size):
-        x = rng.standard_normal() * scatter_scale + los_amplitude
-        values[j] = x * x
-    for j in range(values.size):
-        y = rng.standard_normal() * scatter_scale
-        values[j] = values[j] + y * y
+    if type(rng.bit_generator) is not np.random.PCG64:
+        raise TypeError(f"fading draws: expected a Generator on numpy's PCG64 (np.random.default_rng), got "
+                        f"{type(rng.bit_generator).__name__}")
+    if _PCG64_LOW_WORD is None:
+        raise RuntimeError("fading draws: numpy's PCG64 state is in a layout the kernel engine does not know; "
+                           "use engine='reference'")
+    return ctypes.c_void_p.from_address(rng.bit_generator.ctypes.state_address).value
+
+
+def _pcg64_low_word() -> int | None:
+    """Which 64-bit word of each 128-bit number in numpy's PCG64 state is the low one: 0 where numpy
+    uses the compiler's 128-bit integer (GCC, Clang: low word first), 1 where it uses its own
+    {high, low} struct (MSVC); None where the memory matches neither."""
+    probe = np.random.PCG64(2023)
+    pointer = ctypes.c_void_p.from_address(probe.ctypes.state_address).value
+    words = list((ctypes.c_uint64 * 4).from_address(pointer))
+    numbers = probe.state["state"]
+    halves = [(value & (2**64 - 1), value >> 64) for value in (numbers["state"], numbers["inc"])]
+    for low_word in (0, 1):
+        if all(words[2 * k + low_word] == low and words[2 * k + 1 - low_word] == high
+               for k, (low, high) in enumerate(halves)):
+            return low_word
+    return None
+
+
+_PCG64_LOW_WORD = _pcg64_low_word()
+_PCG64_HIGH_WORD = None if _PCG64_LOW_WORD is None else 1 - _PCG64_LOW_WORD
+# PCG64's 128-bit LCG multiplier (numpy's pcg64.h, the PCG family's default).
+PCG64_MULTIPLIER = (2549297995355413924 << 64) + 4865540595714422341
+
+
+@intrinsic
+def _load_word(typingctx, address, index):
+    """The uint64 at ``address`` + 8 ``index`` bytes."""
+    def codegen(context, builder, signature, args):
+        word_pointer = builder.inttoptr(args[0], ir.IntType(64).as_pointer())
+        return builder.load(builder.gep(word_pointer, [args[1]]))
+    return types.uint64(types.uint64, types.int64), codegen
+
+
+@intrinsic
+def _store_word(typingctx, address, index, value):
+    """Write the uint64 ``value`` at ``address`` + 8 ``index`` bytes."""
+    def codegen(context, builder, signature, args):
+        word_pointer = builder.inttoptr(args[0], ir.IntType(64).as_pointer())
+        builder.store(args[2], builder.gep(word_pointer, [args[1]]))
+        return context.get_dummy_value()
+    return types.void(types.uint64, types.int64, types.uint64), codegen
+
+
+@intrinsic
+def _pcg64_next(typingctx, low, high, increment_low, increment_high):
+    """One output of numpy's PCG64 from a state held in registers: state <- state * multiplier + inc
+    (mod 2^128), output XSL-RR of the new state (the high and low halves xor-ed, rotated right by the
+    top 6 bits). Returns (new low, new high, output)."""
+    def codegen(context, builder, signature, args):
+        int128, int64 = ir.IntType(128), ir.IntType(64)
+
+        def join(low_half, high_half):
+            return builder.or_(builder.zext(low_half, int128), builder.shl(builder.zext(high_half, int128), int128(64)))
+
+        state = builder.add(builder.mul(join(args[0], args[1]), int128(PCG64_MULTIPLIER)), join(args[2], args[3]))
+        new_low = builder.trunc(state, int64)
+        new_high = builder.trunc(builder.lshr(state, int128(64)), int64)
+        rotation = builder.trunc(builder.lshr(state, int128(122)), int64)
+        mixed = builder.xor(new_high, new_low)
+        rotated = builder.or_(builder.lshr(mixed, rotation), builder.shl(mixed, builder.and_(builder.neg(rotation),
+                                                                                              int64(63))))
+        return context.make_tuple(builder, signature.return_type, [new_low, new_high, rotated])
+    return types.UniTuple(types.uint64, 3)(types.uint64, types.uint64, types.uint64, types.uint64), codegen
+
+
+@_compiled_inline
+def _pcg64_next_double(low, high, increment_low, increment_high):
+    """numpy's PCG64 double in [0, 1): the top 53 bits of an output. Returns (new low, new high, u)."""
+    low, high, bits = _pcg64_next(low, high, increment_low, increment_high)
+    return low, high, (bits >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@_compiled_inline
+def _standard_normal(low, high, increment_low, increment_high):
+    """numpy's Generator.standard_normal on PCG64 (its ziggurat, with numpy's tables as numba keeps
+    them, and the same wedge and tail tests): the same value and the same outputs taken. The state
+    stays in registers, where numba's Generator calls numpy's bit generator through a pointer and
+    keeps the state in memory. Returns (new low, new high, x)."""
+    while True:
+        low, high, bits = _pcg64_next(low, high, increment_low, increment_high)
+        layer = bits & 0xff
+        bits >>= 8
+        magnitude = (bits >> 1) & 0x000fffffffffffff
+        x = magnitude * ziggurat.wi_double[layer]
+        if bits & 0x1:
+            x = -x
+        if magnitude < ziggurat.ki_double[layer]:
+            return low, high, x
+        if layer == 0:  # the tail beyond r, by Marsaglia's exponential rejection
+            while True:
+                low, high, u = _pcg64_next_double(low, high, increment_low, increment_high)
+                xx = -ziggurat.ziggurat_nor_inv_r * np.log1p(-u)
+                low, high, u = _pcg64_next_double(low, high, increment_low, increment_high)
+                yy = -np.log1p(-u)
+                if yy + yy > xx * xx:
+                    tail = ziggurat.ziggurat_nor_r + xx
+                    return low, high, (-tail if (magnitude >> 8) & 0x1 else tail)
+        else:  # the wedge of the layer, against the density
+            low, high, u = _pcg64_next_double(low, high, increment_low, increment_high)
+            if ((ziggurat.fi_double[layer - 1] - ziggurat.fi_double[layer]) * u + ziggurat.fi_double[layer]
+                    < np.exp(-0.5 * x * x)):
+                return low, high, x
+
+
+@_compiled_inline
+def _draw_block_pair(address_a, values_a, address_b, values_b, paired, los_amplitude, scatter_scale):
+    """|g|^2 of eq. (5) into ``values_a`` from the generator at ``address_a`` and, when ``paired``, into
+    ``values_b`` from the one at ``address_b``, side by side: one generator's steps wait on each other
+    (a 128-bit multiply each), two interleave. Per generator, 2 normals a value, all the x's of the
+    block before all its y's, as physics.rician_power_gain takes them."""
+    low_a, high_a = _load_word(address_a, _PCG64_LOW_WORD), _load_word(address_a, _PCG64_HIGH_WORD)
+    inc_low_a, inc_high_a = _load_word(address_a, 2 + _PCG64_LOW_WORD), _load_word(address_a, 2 + _PCG64_HIGH_WORD)
+    low_b, high_b = _load_word(address_b, _PCG64_LOW_WORD), _load_word(address_b, _PCG64_HIGH_WORD)
+    inc_low_b, inc_high_b = _load_word(address_b, 2 + _PCG64_LOW_WORD), _load_word(address_b, 2 + _PCG64_HIGH_WORD)
+    for j in range(values_a.size):
+        low_a, high_a, normal = _standard_normal(low_a, high_a, inc_low_a, inc_high_a)
+        x = normal * scatter_scale + los_amplitude
+        values_a[j] = x * x
+        if paired:
+            low_b, high_b, normal = _standard_normal(low_b, high_b, inc_low_b, inc_high_b)
+            x = normal * scatter_scale + los_amplitude
+            values_b[j] = x * x
+    for j in range(values_a.size):
+        low_a, high_a, normal = _standard_normal(low_a, high_a, inc_low_a, inc_high_a)
+        y = normal * scatter_scale
+        values_a[j] = values_a[j] + y * y
+        if paired:
+            low_b, high_b, normal = _standard_normal(low_b, high_b, inc_low_b, inc_high_b)
+            y = normal * scatter_scale
+            values_b[j] = values_b[j] + y * y
+    _store_word(address_a, _PCG64_LOW_WORD, low_a)
+    _store_word(address_a, _PCG64_HIGH_WORD, high_a)
+    if paired:
+        _store_word(address_b, _PCG64_LOW_WORD, low_b)
+        _store_word(address_b, _PCG64_HIGH_WORD, high_b)
+
+
+@_compiled
+def draw_power_gain_blocks(state_addresses, copies, first, end, los_amplitude, scatter_scale, fading):
+    """A new fading block for copies ``copies[first:end]``: ``fading[c]`` filled with |g|^2 of eq. (5)
+    drawn from copy c's generator, the numbers and the generator state after of
+    ``physics.rician_power_gain(rng, fading[c].shape, K)``, in about 3 ns per normal (numpy's
+    ``standard_normal`` takes 11-13 ns). Two copies are drawn side by side.
+
+    state_addresses: (B,) uint64 ``pcg64_state_address`` of each copy's generator (advanced).
+    copies: (K,) distinct int copy indices. los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
+    fading: (B, S, N, M) C-contiguous blocks (rows of ``copies[first:end]`` written).
+    """
+    for j in range(first, end, 2):
+        paired = j + 1 < end
+        partner = copies[j + 1] if paired else copies[j]
+        _draw_block_pair(state_addresses[copies[j]], fading[copies[j]].reshape(-1), state_addresses[partner],
+                         fading[partner].reshape(-1), paired, los_amplitude, scatter_scale)
 
 
 @_compiled_parallel
-def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, scatter_scale, fading):
-    """draw_power_gain_block for each copy of ``copies``, split into ``num_ranges`` ranges drawn side by
-    side on numba's threads: ``fading[i]`` from ``rngs[i]`` (a numba.typed.List of the copies'
-    Generators), each copy from its own generator.
-
-    copies: (K,) distinct int copy indices. fading: (B, S, N, M) blocks (rows of ``copies`` written).
-    """
+def draw_power_gain_blocks_threaded(num_ranges, state_addresses, copies, los_amplitude, scatter_scale, fading):
+    """draw_power_gain_blocks for all of ``copies``, split into ``num_ranges`` ranges drawn side by
+    side on numba's threads; each copy from its own generator, so the numbers are those of one thread."""
     count = copies.shape[0]
     for part in numba.prange(num_ranges):
-        for j in range(part * count // num_ranges, (part + 1) * count // num_ranges):
-            copy = copies[j]
-            draw_power_gain_block(rngs[copy], los_amplitude, scatter_scale, fading[copy])
+        draw_power_gain_blocks(state_addresses, copies, part * count // num_ranges, (part + 1) * count // num_ranges,
+                               los_amplitude, scatter_scale, fading)
 
 
 @intrinsic

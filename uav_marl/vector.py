@@ -21,7 +21,6 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import numba
 import numpy as np
 from gymnasium import spaces
 
@@ -140,14 +139,11 @@ class UAVSemComVector:
             ``NUMBA_NUM_THREADS``, by default the number of cores]. With more than 1 the copies are
             split into that many ranges stepped side by side on numba's threading layer; each copy is
             still computed alone from its own generator, so every number is the same as with 1. It
-            pays from some tens of copies on and costs at B = 1 (docs/performance.md). The first
-            refill of several copies (in ``reset``, and again after ``reset(seed=...)`` or
-            ``set_state``) builds a numba list of the generators: about 0.5 s the first time in a
-            process, then about 10 ms per 1024 copies. numba's threading layer sets the limits:
-            with its ``omp`` layer (GNU OpenMP, what a pip install on Linux uses without TBB) a
-            process forked after a threaded step is terminated by numba if it steps threaded (use
-            the spawn start method there, or ``NUMBA_THREADING_LAYER=tbb``; ``workqueue`` forks
-            safely but was slower than one thread here).
+            pays from some tens of copies on and costs at B = 1 (docs/performance.md). numba's
+            threading layer sets the limits: with its ``omp`` layer (GNU OpenMP, what a pip install
+            on Linux uses without TBB) a process forked after a threaded step is terminated by numba
+            if it steps threaded (use the spawn start method there, or ``NUMBA_THREADING_LAYER=tbb``;
+            ``workqueue`` forks safely but was slower than one thread here).
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | Mapping | None = None,
@@ -198,7 +194,7 @@ class UAVSemComVector:
         self.step_count = np.zeros(b, dtype=np.int64)
         self.cnr = np.zeros((b, n, self._m))
         self._rngs: list[np.random.Generator] = []
-        self._threads_rngs: Any = None  # numba.typed.List of self._rngs, built by the first threaded draw
+        self._rng_addresses = np.zeros(0, np.uint64)  # kernel.pcg64_state_address of each of self._rngs
         self._fading_slots = fading_block_slots(n, self._m)
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
@@ -258,12 +254,17 @@ class UAVSemComVector:
 
     def _set_rngs(self, rngs: list[np.random.Generator]) -> None:
         self._rngs = rngs
-        self._threads_rngs = None
+        if self.engine == "kernel":
+            self._rng_addresses = np.array([kernel.pcg64_state_address(rng) for rng in rngs], np.uint64)
 
     def __getstate__(self) -> dict[str, Any]:
-        """Pickle and deepcopy without the numba list of the generators (it cannot be pickled; the
-        copy builds its own from its generators when it needs one)."""
-        return {**self.__dict__, "_threads_rngs": None}
+        """Pickle and deepcopy without the generators' addresses, which are this process's and these
+        generators' (the copy takes those of its own generators)."""
+        return {**self.__dict__, "_rng_addresses": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._set_rngs(self._rngs)
 
     def _reset_copies(self, idx: np.ndarray) -> None:
         cfg = self.config
@@ -305,14 +306,11 @@ class UAVSemComVector:
         if positions.max() >= slots:
             spent = idx[positions >= slots]
             if self.num_threads > 1 and len(spent) > 1:
-                if self._threads_rngs is None:
-                    self._threads_rngs = numba.typed.List(self._rngs)
-                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._threads_rngs, spent,
+                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._rng_addresses, spent,
                                                        self._los_amplitude, self._scatter_scale, self._fading)
             elif self.engine == "kernel":
-                for i in spent:
-                    kernel.draw_power_gain_block(self._rngs[i], self._los_amplitude, self._scatter_scale,
-                                                 self._fading[i])
+                kernel.draw_power_gain_blocks(self._rng_addresses, spent, 0, len(spent), self._los_amplitude,
+                                              self._scatter_scale, self._fading)
             else:
                 for i in spent:
                     self._fading[i] = physics.rician_power_gain(self._rngs[i], (slots, self._n, self._m),
