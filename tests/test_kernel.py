@@ -124,12 +124,15 @@ def test_fading_blocks_are_the_references_draw(k_factor):
         drawn = [np.random.default_rng([seed, copy]) for copy in range(4)]
         expected = [np.random.default_rng([seed, copy]) for copy in range(4)]
         addresses = np.array([kernel.pcg64_state_address(rng) for rng in drawn], np.uint64)
-        fading = np.full((4, *shape), -1.0)
+        fading, fading_db = np.full((4, *shape), -1.0), np.full((4, *shape), 7.0)
         for _ in range(6):
-            kernel.draw_power_gain_blocks(addresses, drawn_copies, 0, 3, los, scatter, fading)
+            kernel.draw_power_gain_blocks(addresses, drawn_copies, 0, 3, los, scatter, fading, fading_db,
+                                          *kernel.NUMPY_LOG10_LOOP)
             for copy in drawn_copies:
                 np.testing.assert_array_equal(fading[copy], physics.rician_power_gain(expected[copy], shape, k_factor))
-        assert np.all(fading[1] == -1.0)
+                with np.errstate(divide="ignore"):
+                    np.testing.assert_array_equal(fading_db[copy], 10.0 * np.log10(fading[copy]))
+        assert np.all(fading[1] == -1.0) and np.all(fading_db[1] == 7.0)
         assert [rng.bit_generator.state for rng in drawn] == [rng.bit_generator.state for rng in expected]
 
 
@@ -263,3 +266,21 @@ def test_kernels_run_from_a_read_only_install(tmp_path):
     assert any((cache_home / "numba").rglob("*.nbi"))
     cache_type, hits = run_step_script(site, str(cache_home))
     assert cache_type == "FunctionCache" and int(hits) > 0
+
+
+def test_without_numpys_log10_loop_the_db_is_taken_in_python(monkeypatch):
+    """Where kernel._numpy_log10_loop finds no usable loop (NUMPY_LOG10_LOOP = (0, 0)) the draws leave
+    the dB to np.log10 in Python: the same observations and dB blocks, over refills (16 slots a block)."""
+    from uav_marl import kernel
+
+    cfg = EnvConfig(num_users=64, num_channels=16)
+    inline, in_python = UAVSemComVector(3, "hybrid", cfg), UAVSemComVector(3, "hybrid", cfg)
+    rng = np.random.default_rng(2)
+    slots = [random_actions(inline, rng) for _ in range(40)]
+    expected = [inline.reset(seed=9)] + [inline.step(actions) for actions in slots]
+    monkeypatch.setattr(kernel, "NUMPY_LOG10_LOOP", (0, 0))
+    got = [in_python.reset(seed=9)] + [in_python.step(actions) for actions in slots]
+    for slot, (want, have) in enumerate(zip(expected, got, strict=True)):
+        for agent in want[0]:
+            np.testing.assert_array_equal(have[0][agent], want[0][agent], err_msg=f"slot {slot} {agent}")
+    np.testing.assert_array_equal(in_python._fading_db, inline._fading_db)

@@ -27,7 +27,7 @@ import math
 import numba
 import numpy as np
 from llvmlite import ir
-from numba.core import types
+from numba.core import cgutils, types
 from numba.extending import intrinsic
 from numba.np.random import _constants as ziggurat  # numpy's ziggurat tables, which numpy does not export
 
@@ -150,6 +150,85 @@ _PCG64_HIGH_WORD = None if _PCG64_LOW_WORD is None else 1 - _PCG64_LOW_WORD
 PCG64_MULTIPLIER = (2549297995355413924 << 64) + 4865540595714422341
 
 
+class _UfuncHead(ctypes.Structure):
+    """The first fields of numpy's PyUFuncObject (numpy/ufuncobject.h, unchanged since numpy 1.x)."""
+    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
+                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
+                ("functions", ctypes.c_void_p), ("data", ctypes.c_void_p), ("ntypes", ctypes.c_int),
+                ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p), ("types", ctypes.c_void_p)]
+
+
+_UFUNC_LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_ssize_t),
+                               ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
+
+
+def _numpy_log10_loop() -> tuple[int, int]:
+    """The address of numpy's own float64 inner loop of ``np.log10`` and of its data, so that the
+    compiled draws can take each block's dB with numpy's log10 (SIMD, and the numbers np.log10
+    gives: numba's log10 differs in the last bit for about 1 value in 5, and is slower).
+
+    numpy has no API for its loops, so they are read from the ufunc's C struct. Before use, the
+    struct's fields are checked against what ``np.log10`` says of itself (nin, nout, nargs, name, the
+    type signatures), and the loop against ``np.log10`` on probe values; (0, 0) where a check fails,
+    and the dB is then taken by ``np.log10`` in Python (``UAVSemComVector._update_fading_db``).
+    """
+    ufunc = np.log10
+    head = _UfuncHead.from_address(id(ufunc))
+    if ((head.nin, head.nout, head.nargs, head.ntypes) != (ufunc.nin, ufunc.nout, ufunc.nargs, ufunc.ntypes)
+            or head.name != b"log10" or not head.functions or not head.types):
+        return 0, 0
+    codes = bytes((ctypes.c_char * (2 * head.ntypes)).from_address(head.types))
+    expected_codes = bytes(np.dtype(char).num for signature in ufunc.types for char in signature.split("->"))
+    if codes != expected_codes:
+        return 0, 0
+    index = ufunc.types.index("d->d")
+    loop = ctypes.c_void_p.from_address(head.functions + ctypes.sizeof(ctypes.c_void_p) * index).value
+    data = ctypes.c_void_p.from_address(head.data + ctypes.sizeof(ctypes.c_void_p) * index).value if head.data else None
+    probe = np.concatenate([[0.0, 5e-324, 1e-310, 1.0, 10.0, 1e300, np.inf],
+                            np.random.default_rng(0).lognormal(0.0, 3.0, 4096)])
+    result = np.empty_like(probe)
+    _UFUNC_LOOP(loop)((ctypes.c_void_p * 2)(probe.ctypes.data, result.ctypes.data), (ctypes.c_ssize_t * 1)(probe.size),
+                      (ctypes.c_ssize_t * 2)(probe.itemsize, result.itemsize), data)
+    with np.errstate(divide="ignore"):
+        if not np.array_equal(result, np.log10(probe)):
+            return 0, 0
+    return loop, data or 0
+
+
+# (loop, data) addresses, passed to the draws at each call (never compiled in: they change per process).
+NUMPY_LOG10_LOOP = _numpy_log10_loop()
+
+
+@intrinsic
+def _call_unary_loop(typingctx, loop, data, source, target, count):
+    """Call the numpy ufunc inner loop at ``loop`` (``void loop(char **args, npy_intp const *dimensions,
+    npy_intp const *steps, void *data)``) on ``count`` contiguous float64 at ``source``, into ``target``."""
+    def codegen(context, builder, signature, args):
+        loop_address, data_address, source_address, target_address, count_value = args
+        byte_pointer, int64 = ir.IntType(8).as_pointer(), ir.IntType(64)
+        operands = cgutils.alloca_once(builder, byte_pointer, size=2)
+        builder.store(builder.inttoptr(source_address, byte_pointer), operands)
+        builder.store(builder.inttoptr(target_address, byte_pointer), builder.gep(operands, [int64(1)]))
+        dimensions = cgutils.alloca_once_value(builder, count_value)
+        steps = cgutils.alloca_once(builder, int64, size=2)
+        builder.store(int64(8), steps)
+        builder.store(int64(8), builder.gep(steps, [int64(1)]))
+        loop_type = ir.FunctionType(ir.VoidType(), [byte_pointer.as_pointer(), int64.as_pointer(), int64.as_pointer(),
+                                                    byte_pointer])
+        builder.call(builder.inttoptr(loop_address, loop_type.as_pointer()),
+                     [operands, dimensions, steps, builder.inttoptr(data_address, byte_pointer)])
+        return context.get_dummy_value()
+    return types.void(types.uint64, types.uint64, types.uint64, types.uint64, types.int64), codegen
+
+
+@_compiled_inline
+def _decibels(log10_loop, log10_data, values, decibels):
+    """decibels = 10 log10(values), with numpy's log10 loop (contiguous float64 arrays of one size)."""
+    _call_unary_loop(log10_loop, log10_data, values.ctypes.data, decibels.ctypes.data, values.size)
+    for j in range(decibels.size):
+        decibels[j] = decibels[j] * 10.0
+
+
 @intrinsic
 def _load_word(typingctx, address, index):
     """The uint64 at ``address`` + 8 ``index`` bytes."""
@@ -264,31 +343,39 @@ def _draw_block_pair(address_a, values_a, address_b, values_b, paired, los_ampli
 
 
 @_compiled
-def draw_power_gain_blocks(state_addresses, copies, first, end, los_amplitude, scatter_scale, fading):
+def draw_power_gain_blocks(state_addresses, copies, first, end, los_amplitude, scatter_scale, fading, fading_db,
+                           log10_loop, log10_data):
     """A new fading block for copies ``copies[first:end]``: ``fading[c]`` filled with |g|^2 of eq. (5)
     drawn from copy c's generator, the numbers and the generator state after of
     ``physics.rician_power_gain(rng, fading[c].shape, K)``, in about 3 ns per normal (numpy's
-    ``standard_normal`` takes 11-13 ns). Two copies are drawn side by side.
+    ``standard_normal`` takes 11-13 ns). Two copies are drawn side by side; their dB follows while
+    the blocks are in the cache.
 
     state_addresses: (B,) uint64 ``pcg64_state_address`` of each copy's generator (advanced).
     copies: (K,) distinct int copy indices. los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
-    fading: (B, S, N, M) C-contiguous blocks (rows of ``copies[first:end]`` written).
+    fading, fading_db: (B, S, N, M) C-contiguous blocks and their 10 log10 (rows of ``copies[first:end]``
+    written; fading_db only where log10_loop is not 0). log10_loop, log10_data: ``NUMPY_LOG10_LOOP``.
     """
     for j in range(first, end, 2):
         paired = j + 1 < end
-        partner = copies[j + 1] if paired else copies[j]
-        _draw_block_pair(state_addresses[copies[j]], fading[copies[j]].reshape(-1), state_addresses[partner],
+        copy, partner = copies[j], copies[j + 1] if paired else copies[j]
+        _draw_block_pair(state_addresses[copy], fading[copy].reshape(-1), state_addresses[partner],
                          fading[partner].reshape(-1), paired, los_amplitude, scatter_scale)
+        if log10_loop:
+            _decibels(log10_loop, log10_data, fading[copy].reshape(-1), fading_db[copy].reshape(-1))
+            if paired:
+                _decibels(log10_loop, log10_data, fading[partner].reshape(-1), fading_db[partner].reshape(-1))
 
 
 @_compiled_parallel
-def draw_power_gain_blocks_threaded(num_ranges, state_addresses, copies, los_amplitude, scatter_scale, fading):
+def draw_power_gain_blocks_threaded(num_ranges, state_addresses, copies, los_amplitude, scatter_scale, fading,
+                                    fading_db, log10_loop, log10_data):
     """draw_power_gain_blocks for all of ``copies``, split into ``num_ranges`` ranges drawn side by
     side on numba's threads; each copy from its own generator, so the numbers are those of one thread."""
     count = copies.shape[0]
     for part in numba.prange(num_ranges):
         draw_power_gain_blocks(state_addresses, copies, part * count // num_ranges, (part + 1) * count // num_ranges,
-                               los_amplitude, scatter_scale, fading)
+                               los_amplitude, scatter_scale, fading, fading_db, log10_loop, log10_data)
 
 
 @intrinsic

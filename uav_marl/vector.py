@@ -305,18 +305,21 @@ class UAVSemComVector:
         positions = self._fading_pos if idx is self._all else self._fading_pos[idx]
         if positions.max() >= slots:
             spent = idx[positions >= slots]
-            if self.num_threads > 1 and len(spent) > 1:
-                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._rng_addresses, spent,
-                                                       self._los_amplitude, self._scatter_scale, self._fading)
-            elif self.engine == "kernel":
-                kernel.draw_power_gain_blocks(self._rng_addresses, spent, 0, len(spent), self._los_amplitude,
-                                              self._scatter_scale, self._fading)
-            else:
+            if self.engine == "reference":
                 for i in spent:
                     self._fading[i] = physics.rician_power_gain(self._rngs[i], (slots, self._n, self._m),
                                                                 self.config.rician_k)
+            elif self.num_threads > 1 and len(spent) > 1:
+                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._rng_addresses, spent,
+                                                       self._los_amplitude, self._scatter_scale, self._fading,
+                                                       self._fading_db, *kernel.NUMPY_LOG10_LOOP)
+            else:
+                kernel.draw_power_gain_blocks(self._rng_addresses, spent, 0, len(spent), self._los_amplitude,
+                                              self._scatter_scale, self._fading, self._fading_db,
+                                              *kernel.NUMPY_LOG10_LOOP)
             self._fading_pos[spent] = 0
-            self._update_fading_db(spent)
+            if self.engine == "reference" or not kernel.NUMPY_LOG10_LOOP[0]:
+                self._update_fading_db(spent)
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
         # Block by block, in place: gathering all the blocks at once (15 MiB at B = 1024) spills the
