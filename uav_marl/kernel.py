@@ -470,6 +470,13 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
     ``copies`` written.
     """
     num_users, num_channels = cnr.shape[1], cnr.shape[2]
+    # Parameters in locals: read through params, each would be loaded again after every store to an
+    # output array (which the compiler cannot prove does not alias params); about 4% of the kernel.
+    data_bits, height_sq_m2, ref_gain = params[DATA_BITS], params[HEIGHT_SQ_M2], params[REF_GAIN]
+    neg_half_path_loss_exponent, inv_noise_power = params[NEG_HALF_PATH_LOSS_EXPONENT], params[INV_NOISE_POWER]
+    cnr_db_at_1m, cnr_obs_scale, cnr_obs_offset = params[CNR_DB_AT_1M], params[CNR_OBS_SCALE], params[CNR_OBS_OFFSET]
+    max_steps, two_over_area = params[MAX_STEPS], params[TWO_OVER_AREA]
+    observes_time, observes_positions = params[OBSERVES_TIME], params[OBSERVES_POSITIONS]
     slot_bytes = num_users * num_channels * fading.itemsize
     block_bytes = fading.shape[1] * slot_bytes
     gains_address, decibels_address = fading.ctypes.data, fading_db.ctypes.data
@@ -486,32 +493,32 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
         fading_pos[b] = slot + 1
         k = num_users
         for n in range(num_users):
-            residual = remaining_bits[b, n] / params[DATA_BITS]
+            residual = remaining_bits[b, n] / data_bits
             obs_channel[b, n] = residual
             obs_continuous[b, n] = residual
             dx = users_xy_m[b, n, 0] - uav_xy_m[b, 0]
             dy = users_xy_m[b, n, 1] - uav_xy_m[b, 1]
-            log_distance_sq = math.log((dx * dx + dy * dy) + params[HEIGHT_SQ_M2])
-            beta = params[REF_GAIN] * math.exp(params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq)
-            user_db = params[CNR_DB_AT_1M] + 10.0 * INV_LN10 * params[NEG_HALF_PATH_LOSS_EXPONENT] * log_distance_sq
+            log_distance_sq = math.log((dx * dx + dy * dy) + height_sq_m2)
+            beta = ref_gain * math.exp(neg_half_path_loss_exponent * log_distance_sq)
+            user_db = cnr_db_at_1m + 10.0 * INV_LN10 * neg_half_path_loss_exponent * log_distance_sq
             for m in range(num_channels):
-                cnr[b, n, m] = beta * fading[b, slot, n, m] * params[INV_NOISE_POWER]
-                value = params[CNR_OBS_SCALE] * (user_db + fading_db[b, slot, n, m]) + params[CNR_OBS_OFFSET]
+                cnr[b, n, m] = beta * fading[b, slot, n, m] * inv_noise_power
+                value = cnr_obs_scale * (user_db + fading_db[b, slot, n, m]) + cnr_obs_offset
                 obs_channel[b, k] = min(max(value, -1.0), 1.0)
                 obs_continuous[b, k] = obs_channel[b, k]
                 k += 1
-        elapsed = step_count[b] / params[MAX_STEPS]
-        if params[OBSERVES_TIME]:
+        elapsed = step_count[b] / max_steps
+        if observes_time:
             obs_channel[b, k] = elapsed
         for axis in range(2):
-            obs_continuous[b, k + axis] = uav_xy_m[b, axis] * params[TWO_OVER_AREA] - 1.0
+            obs_continuous[b, k + axis] = uav_xy_m[b, axis] * two_over_area - 1.0
         k += 2
-        if params[OBSERVES_POSITIONS]:
+        if observes_positions:
             for n in range(num_users):
                 for axis in range(2):
-                    obs_continuous[b, k] = users_xy_m[b, n, axis] * params[TWO_OVER_AREA] - 1.0
+                    obs_continuous[b, k] = users_xy_m[b, n, axis] * two_over_area - 1.0
                     k += 1
-        if params[OBSERVES_TIME]:
+        if observes_time:
             obs_continuous[b, k] = elapsed
 
 
@@ -557,18 +564,27 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
     num_users = channel_action.shape[1]
     num_channels = cnr.shape[2]
     power_source = int(params[POWER_SOURCE])
+    # Parameters in locals, as in observe_copies.
+    eta_min, eta_span, max_power_w = params[ETA_MIN], params[ETA_SPAN], params[MAX_POWER_W]
+    bandwidth_hz, slot_s, inv_data_bits = params[BANDWIDTH_HZ], params[SLOT_S], params[INV_DATA_BITS]
+    w1, w2, w3, w4 = params[W1], params[W2], params[W3], params[W4]
+    energy_at_full_scale_j, per_bit_utility = params[ENERGY_AT_FULL_SCALE_J], params[PER_BIT_UTILITY]
+    quality_weight, energy_weight = params[QUALITY_WEIGHT], params[ENERGY_WEIGHT]
+    max_move_m, area_size_m, max_steps = params[MAX_MOVE_M], params[AREA_SIZE_M], params[MAX_STEPS]
+    time_reward, fail_penalty = params[TIME_REWARD], params[FAIL_PENALTY]
+    out_of_area_penalty = params[OUT_OF_AREA_PENALTY]
     for b in range(first, end):
         # Action mapping (decode_actions): [-1, 1] -> eta in [eta_min, 1], p in [0, P_max], move in m.
         for n in range(num_users):
             unit_eta = min(max(continuous_action[b, n], -1.0), 1.0)
-            eta[b, n] = params[ETA_MIN] + 0.5 * (unit_eta + 1.0) * params[ETA_SPAN]
+            eta[b, n] = eta_min + 0.5 * (unit_eta + 1.0) * eta_span
             if power_source == POWER_FROM_CONTINUOUS:
                 unit = min(max(continuous_action[b, num_users + n], -1.0), 1.0)
             elif power_source == POWER_FROM_POWER_AGENT:
                 unit = min(max(power_action[b, n], -1.0), 1.0)
             else:
                 unit = 1.0
-            power_w[b, n] = 0.5 * (unit + 1.0) * params[MAX_POWER_W]
+            power_w[b, n] = 0.5 * (unit + 1.0) * max_power_w
             # Users that have finished no longer transmit (they would only add interference).
             if remaining_bits[b, n] > 0.0:
                 used_channel[b, n] = channel_action[b, n]
@@ -580,32 +596,32 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
         all_delivered = True
         for n in range(num_users):
             # eq. (9), log2 x = ln x / ln 2 (ln is the cheaper call); unscheduled users have rate 0.
-            rate_bps[b, n] = params[BANDWIDTH_HZ] * (math.log(1.0 + sinr[b, n]) * INV_LN2) if sinr[b, n] > 0.0 else 0.0
-            delivered = min(rate_bps[b, n] * params[SLOT_S], remaining_bits[b, n])  # eq. (13)
+            rate_bps[b, n] = bandwidth_hz * (math.log(1.0 + sinr[b, n]) * INV_LN2) if sinr[b, n] > 0.0 else 0.0
+            delivered = min(rate_bps[b, n] * slot_s, remaining_bits[b, n])  # eq. (13)
             delivered_bits[b, n] = delivered
             remaining_after[b, n] = remaining_bits[b, n] - delivered
             all_delivered = all_delivered and remaining_after[b, n] <= 0.0
             scale = eta[b, n]
-            quality[b, n] = params[W1] * math.log(params[W2] / scale + params[W3]) + params[W4]  # eq. (2)
-            energy_j[b, n] = params[ENERGY_AT_FULL_SCALE_J] * scale * scale  # eq. (12)
-            user_utility[b, n] = params[QUALITY_WEIGHT] * quality[b, n] - params[ENERGY_WEIGHT] * energy_j[b, n]
+            quality[b, n] = w1 * math.log(w2 / scale + w3) + w4  # eq. (2)
+            energy_j[b, n] = energy_at_full_scale_j * scale * scale  # eq. (12)
+            user_utility[b, n] = quality_weight * quality[b, n] - energy_weight * energy_j[b, n]
             # per_bit: eq. (11) spread over the slots by the share of U delivered; per_slot: eq. (14).
-            utility_weight[b, n] = delivered * params[INV_DATA_BITS] if params[PER_BIT_UTILITY] else 1.0
+            utility_weight[b, n] = delivered * inv_data_bits if per_bit_utility else 1.0
             utility += utility_weight[b, n] * user_utility[b, n]
         # eq. (18): move, clipped to the area; a move that would leave it is penalised (eq. 19).
         leaves = False
         for axis in range(2):
             unit_move = min(max(continuous_action[b, continuous_action.shape[1] - 2 + axis], -1.0), 1.0)
-            target = uav_xy_m[b, axis] + unit_move * params[MAX_MOVE_M]
-            leaves = leaves or target < 0.0 or target > params[AREA_SIZE_M]
-            uav_after[b, axis] = min(max(target, 0.0), params[AREA_SIZE_M])
+            target = uav_xy_m[b, axis] + unit_move * max_move_m
+            leaves = leaves or target < 0.0 or target > area_size_m
+            uav_after[b, axis] = min(max(target, 0.0), area_size_m)
         out_of_area[b] = leaves
         step_count[b] += 1
         terminated[b] = all_delivered
-        truncated[b] = not all_delivered and step_count[b] >= params[MAX_STEPS]
+        truncated[b] = not all_delivered and step_count[b] >= max_steps
         # eqs. (16), (19): time cost + utility, r_fail when T_max ends the mission with data left.
-        channel_reward[b] = params[TIME_REWARD] + utility + params[FAIL_PENALTY] * truncated[b]
-        continuous_reward[b] = channel_reward[b] + params[OUT_OF_AREA_PENALTY] * leaves
+        channel_reward[b] = time_reward + utility + fail_penalty * truncated[b]
+        continuous_reward[b] = channel_reward[b] + out_of_area_penalty * leaves
     observe_copies(np.arange(first, end), fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after,
                    step_count, params, next_cnr, obs_channel, obs_continuous)
 
