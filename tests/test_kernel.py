@@ -284,3 +284,23 @@ def test_without_numpys_log10_loop_the_db_is_taken_in_python(monkeypatch):
         for agent in want[0]:
             np.testing.assert_array_equal(have[0][agent], want[0][agent], err_msg=f"slot {slot} {agent}")
     np.testing.assert_array_equal(in_python._fading_db, inline._fading_db)
+
+
+def test_a_refused_generator_leaves_the_old_generators_and_addresses(monkeypatch):
+    """_set_rngs takes the new generators' addresses before it replaces anything: when one is refused,
+    the simulator keeps the generators its addresses point to (the draws would otherwise follow
+    addresses of freed generators)."""
+    from uav_marl import kernel
+
+    sim = UAVSemComVector(2, "hybrid", EnvConfig())
+    sim.reset(seed=0)
+    rngs, addresses = sim._rngs, sim._rng_addresses.copy()
+
+    def refuse(rng):
+        raise RuntimeError("refused")
+
+    monkeypatch.setattr(kernel, "pcg64_state_address", refuse)
+    with pytest.raises(RuntimeError, match="refused"):
+        sim.reset(seed=1)
+    assert sim._rngs is rngs
+    np.testing.assert_array_equal(sim._rng_addresses, addresses)

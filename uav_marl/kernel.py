@@ -29,7 +29,7 @@ import numpy as np
 from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic
-from numba.np.random import _constants as ziggurat  # numpy's ziggurat tables, which numpy does not export
+from numba.np.random import _constants as ziggurat  # numpy's ziggurat tables (private; numba pinned to 0.68)
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
@@ -122,10 +122,23 @@ def pcg64_state_address(rng: np.random.Generator) -> int:
     if type(rng.bit_generator) is not np.random.PCG64:
         raise TypeError(f"fading draws: expected a Generator on numpy's PCG64 (np.random.default_rng), got "
                         f"{type(rng.bit_generator).__name__}")
-    if _PCG64_LOW_WORD is None:
+    pointer = _pcg64_state_pointer(rng.bit_generator)
+    if _PCG64_LOW_WORD is None or pointer is None:
         raise RuntimeError("fading draws: numpy's PCG64 state is in a layout the kernel engine does not know; "
                            "use engine='reference'")
-    return ctypes.c_void_p.from_address(rng.bit_generator.ctypes.state_address).value
+    return pointer
+
+
+def _pcg64_state_pointer(bit_generator: np.random.PCG64) -> int | None:
+    """The address of the 128-bit state and increment of ``bit_generator``: the first field of the
+    struct at ``bit_generator.ctypes.state_address`` (numpy's pcg64_state). numpy keeps both inside
+    the generator object; None where either address lies outside it, so that nothing else is read."""
+    start, end = id(bit_generator), id(bit_generator) + type(bit_generator).__basicsize__
+    state_address = bit_generator.ctypes.state_address
+    if not start <= state_address <= end - ctypes.sizeof(ctypes.c_void_p):
+        return None
+    pointer = ctypes.c_void_p.from_address(state_address).value
+    return pointer if pointer is not None and start <= pointer <= end - 4 * ctypes.sizeof(ctypes.c_uint64) else None
 
 
 def _pcg64_low_word() -> int | None:
@@ -133,7 +146,9 @@ def _pcg64_low_word() -> int | None:
     uses the compiler's 128-bit integer (GCC, Clang: low word first), 1 where it uses its own
     {high, low} struct (MSVC); None where the memory matches neither."""
     probe = np.random.PCG64(2023)
-    pointer = ctypes.c_void_p.from_address(probe.ctypes.state_address).value
+    pointer = _pcg64_state_pointer(probe)
+    if pointer is None:
+        return None
     words = list((ctypes.c_uint64 * 4).from_address(pointer))
     numbers = probe.state["state"]
     halves = [(value & (2**64 - 1), value >> 64) for value in (numbers["state"], numbers["inc"])]
@@ -151,9 +166,9 @@ PCG64_MULTIPLIER = (2549297995355413924 << 64) + 4865540595714422341
 
 
 class _UfuncHead(ctypes.Structure):
-    """The first fields of numpy's PyUFuncObject (numpy/ufuncobject.h, unchanged since numpy 1.x)."""
-    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
-                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
+    """The first fields of numpy's PyUFuncObject after the object header (numpy/ufuncobject.h,
+    unchanged since numpy 1.x)."""
+    _fields_ = [("nin", ctypes.c_int), ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
                 ("functions", ctypes.c_void_p), ("data", ctypes.c_void_p), ("ntypes", ctypes.c_int),
                 ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p), ("types", ctypes.c_void_p)]
 
@@ -171,11 +186,16 @@ def _numpy_log10_loop() -> tuple[int, int]:
     struct's fields are checked against what ``np.log10`` says of itself (nin, nout, nargs, name, the
     type signatures), and the loop against ``np.log10`` on probe values; (0, 0) where a check fails,
     and the dB is then taken by ``np.log10`` in Python (``UAVSemComVector._update_fading_db``).
+    Read once, at import: a library that replaces numpy's loops later (mkl_umath) is not followed.
     """
     ufunc = np.log10
-    head = _UfuncHead.from_address(id(ufunc))
+    if not isinstance(ufunc, np.ufunc) or "d->d" not in ufunc.types:
+        return 0, 0
+    # The header is object.__basicsize__ long (16 bytes, 32 on free-threaded builds); the integer
+    # fields are compared before any pointer among them is followed.
+    head = _UfuncHead.from_address(id(ufunc) + object.__basicsize__)
     if ((head.nin, head.nout, head.nargs, head.ntypes) != (ufunc.nin, ufunc.nout, ufunc.nargs, ufunc.ntypes)
-            or head.name != b"log10" or not head.functions or not head.types):
+            or not head.name or not head.functions or not head.types or head.name != b"log10"):
         return 0, 0
     codes = bytes((ctypes.c_char * (2 * head.ntypes)).from_address(head.types))
     expected_codes = bytes(np.dtype(char).num for signature in ufunc.types for char in signature.split("->"))

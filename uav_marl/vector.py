@@ -253,9 +253,10 @@ class UAVSemComVector:
         self._fading_pos[:] = self._fading_slots
 
     def _set_rngs(self, rngs: list[np.random.Generator]) -> None:
-        self._rngs = rngs
-        if self.engine == "kernel":
-            self._rng_addresses = np.array([kernel.pcg64_state_address(rng) for rng in rngs], np.uint64)
+        # The addresses first: if one is refused, neither list changes (the draws would otherwise
+        # follow the addresses of generators no longer held).
+        addresses = [kernel.pcg64_state_address(rng) for rng in rngs] if self.engine == "kernel" else []
+        self._rngs, self._rng_addresses = rngs, np.array(addresses, np.uint64)
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle and deepcopy without the generators' addresses, which are this process's and these
@@ -322,9 +323,10 @@ class UAVSemComVector:
                 self._update_fading_db(spent)
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
-        # Block by block, in place: gathering all the blocks at once (15 MiB at B = 1024) spills the
-        # caches and took 2.7 times as long. numpy's log10 for the kernel engine too: numba's differs
-        # in the last bit for about 1 value in 5, which would move some observations by a float32 step.
+        # The reference engine's dB, set_state's, and the kernel engine's where its draws cannot take
+        # it with numpy's log10 loop (kernel.NUMPY_LOG10_LOOP = (0, 0)); numba's log10 differs from
+        # numpy's in the last bit for about 1 value in 5. Block by block, in place: gathering all the
+        # blocks at once (15 MiB at B = 1024) spills the caches and took 2.7 times as long.
         with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
             for i in idx:
                 block_db = self._fading_db[i]
