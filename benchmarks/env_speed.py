@@ -36,6 +36,7 @@ import numpy as np
 import uav_marl
 from uav_marl import UAVSemComVector, kernel
 from uav_marl.baselines import make_random
+from uav_marl.vector import ENGINES
 
 THREADED = "kernel_threads"  # the kernel engine on --threads threads (batched rows)
 
@@ -99,7 +100,7 @@ def time_batched(config: uav_marl.EnvConfig, layout: str, variant: str, num_envs
 
 
 def compare_engines(rate, repeats: int, duration: float, warmup: float,
-                    variants: tuple[str, ...] = ("kernel", "reference")) -> dict[str, object]:
+                    variants: tuple[str, ...] = ENGINES) -> dict[str, object]:
     """rate(variant, seconds) -> per second; the variants alternate in every repeat. ``speedup`` is
     the median per-repeat ratio of the kernel to the reference, ``threads_speedup`` the threaded
     kernel's (when it ran)."""
@@ -133,7 +134,7 @@ def scaling(layout: str, num_envs: int, repeats: int, duration: float, warmup: f
             row = compare_engines(lambda variant, d, c=config: time_batched(c, layout, variant, num_envs, d),
                                   repeats, duration, warmup)
             rows.append({"num_users": num_users, "num_channels": num_channels, "speedup": row["speedup"],
-                         **{f"{engine}_us": 1e6 / row[engine]["median"] for engine in ("kernel", "reference")}})
+                         **{f"{engine}_us": 1e6 / row[engine]["median"] for engine in ENGINES}})
     return rows
 
 
@@ -187,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     results["single"] = compare_engines(lambda engine, d: time_single(config, args.layout, engine, d),
                                         args.repeats, args.duration, args.warmup)
-    variants = ("kernel", THREADED, "reference") if args.threads > 1 else ("kernel", "reference")
+    variants = ("kernel", THREADED, "reference") if args.threads > 1 else ENGINES
     results["batched"] = {
         b: compare_engines(lambda variant, d, b=b: time_batched(config, args.layout, variant, b, d, args.threads),
                            args.repeats, args.duration, args.warmup, variants)

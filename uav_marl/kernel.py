@@ -291,6 +291,22 @@ def _pcg64_next(typingctx, low, high, increment_low, increment_high):
 
 
 @_compiled_inline
+def _load_pcg64_state(address):
+    """The PCG64 state at ``address`` (``pcg64_state_address``) as (low, high, increment low,
+    increment high) 64-bit words, whichever order numpy keeps them in."""
+    return (_load_word(address, _PCG64_LOW_WORD), _load_word(address, _PCG64_HIGH_WORD),
+            _load_word(address, 2 + _PCG64_LOW_WORD), _load_word(address, 2 + _PCG64_HIGH_WORD))
+
+
+@_compiled_inline
+def _store_pcg64_state(address, low, high):
+    """Write the advanced state (its low and high words) back to the PCG64 at ``address``; the
+    increment does not change."""
+    _store_word(address, _PCG64_LOW_WORD, low)
+    _store_word(address, _PCG64_HIGH_WORD, high)
+
+
+@_compiled_inline
 def _pcg64_next_double(low, high, increment_low, increment_high):
     """numpy's PCG64 double in [0, 1): the top 53 bits of an output. Returns (new low, new high, u)."""
     low, high, bits = _pcg64_next(low, high, increment_low, increment_high)
@@ -335,10 +351,8 @@ def _draw_block_pair(address_a, values_a, address_b, values_b, paired, los_ampli
     ``values_b`` from the one at ``address_b``, side by side: one generator's steps wait on each other
     (a 128-bit multiply each), two interleave. Per generator, 2 normals a value, all the x's of the
     block before all its y's, as physics.rician_power_gain takes them."""
-    low_a, high_a = _load_word(address_a, _PCG64_LOW_WORD), _load_word(address_a, _PCG64_HIGH_WORD)
-    inc_low_a, inc_high_a = _load_word(address_a, 2 + _PCG64_LOW_WORD), _load_word(address_a, 2 + _PCG64_HIGH_WORD)
-    low_b, high_b = _load_word(address_b, _PCG64_LOW_WORD), _load_word(address_b, _PCG64_HIGH_WORD)
-    inc_low_b, inc_high_b = _load_word(address_b, 2 + _PCG64_LOW_WORD), _load_word(address_b, 2 + _PCG64_HIGH_WORD)
+    low_a, high_a, inc_low_a, inc_high_a = _load_pcg64_state(address_a)
+    low_b, high_b, inc_low_b, inc_high_b = _load_pcg64_state(address_b)
     for j in range(values_a.size):
         low_a, high_a, normal = _standard_normal(low_a, high_a, inc_low_a, inc_high_a)
         x = normal * scatter_scale + los_amplitude
@@ -355,11 +369,9 @@ def _draw_block_pair(address_a, values_a, address_b, values_b, paired, los_ampli
             low_b, high_b, normal = _standard_normal(low_b, high_b, inc_low_b, inc_high_b)
             y = normal * scatter_scale
             values_b[j] = values_b[j] + y * y
-    _store_word(address_a, _PCG64_LOW_WORD, low_a)
-    _store_word(address_a, _PCG64_HIGH_WORD, high_a)
+    _store_pcg64_state(address_a, low_a, high_a)
     if paired:
-        _store_word(address_b, _PCG64_LOW_WORD, low_b)
-        _store_word(address_b, _PCG64_HIGH_WORD, high_b)
+        _store_pcg64_state(address_b, low_b, high_b)
 
 
 @_compiled
