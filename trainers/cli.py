@@ -31,6 +31,7 @@ from trainers.config import (
     layout_from_flags,
     load_train_yaml,
 )
+from trainers.policy_scope import check_scope, policy_scope
 from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint, read_checkpoint_meta
 from trainers.rundir import LOCK_NAME, DirectoryInUse, hold_directory, in_use_message, lock_holder
 from uav_marl import __version__
@@ -276,6 +277,12 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100,
                    help="evaluation episodes, the same seeded ones for the policy and the baselines (default 100)")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded with seed + i (every policy)")
+    p.add_argument("--config", metavar="FILE",
+                   help="evaluate on another EnvConfig: a YAML file of EnvConfig fields (or a train YAML's env "
+                        "part) whose keys replace the run's own values")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="change one EnvConfig field of the evaluation (after --config; repeatable), e.g. "
+                        "--set placement_seed=3 or --set num_users=8")
     p.add_argument("--deterministic", action="store_true",
                    help="act with the mode of each policy (default: sample from it)")
     p.add_argument("--render", metavar="OUT.png", help="draw the first episode's trajectory into a PNG file")
@@ -286,16 +293,18 @@ def evaluate_parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConfig, str, str]:
-    """(policy, env config, layout, kind) for a native run/checkpoint or, failing that, an RLlib one."""
-    from trainers.loop import load_learners, make_policy
+def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConfig, str, str, dict[str, Any]]:
+    """(policy, env config, layout, kind, scope) for a native run/checkpoint or, failing that, an RLlib
+    one; the scope is what the policy can act on (:mod:`trainers.policy_scope`)."""
+    from trainers.loop import load_learners, make_policy, scope_of
 
     target = Path(path)
     native_error: CheckpointError | None = None
     if find_checkpoint(target) is not None:
         try:
             learners, train_config, env_config = load_learners(target)
-            return make_policy(learners, deterministic, seed), env_config, train_config.layout, "native"
+            return (make_policy(learners, deterministic, seed), env_config, train_config.layout, "native",
+                    scope_of(train_config, env_config))
         except CheckpointError as err:
             if target.is_dir() or target.suffix == ".pt":
                 raise
@@ -304,10 +313,28 @@ def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConf
         raise CheckpointError(f"{path}: no such file or directory")
     if is_checkpoint(path):
         policy, env_config, layout = policy_from_checkpoint(path, deterministic=deterministic, seed=seed)
-        return policy, env_config, layout, "rllib"
+        return policy, env_config, layout, "rllib", policy_scope(env_config, layout)
     if native_error is not None:
         raise native_error
     raise CheckpointError(f"{path} is not a run directory ({CHECKPOINT_NAME} missing) nor a checkpoint")
+
+
+def evaluation_env_config(run_config: EnvConfig, config_file: str | None, assignments: list[str]) -> EnvConfig:
+    """The run's EnvConfig, with the keys of ``config_file`` (EnvConfig fields, or a train YAML's env
+    part) and then the ``--set`` assignments (``KEY`` or ``env.KEY``) in its place."""
+    values = as_dict(run_config)
+    if config_file:
+        file_train, file_env = _config_file_values(config_file)
+        if file_train and not file_env:
+            raise ConfigError(f"--config: {config_file} holds no EnvConfig fields (evaluate changes the system, not "
+                              f"the training: give EnvConfig keys or a train YAML with an 'env' entry)")
+        values.update(file_env)
+    train_values: dict[str, Any] = {}
+    apply_set_options(assignments, train_values, values)
+    if train_values:
+        raise ConfigError(f"--set: {', '.join('train.' + k for k in train_values)}: evaluate changes EnvConfig "
+                          f"fields only (the policy's training is fixed)")
+    return from_mapping(EnvConfig, values)
 
 
 def render_episode(policy: Any, env_config: EnvConfig, layout: str, seed: int, path: str) -> None:
@@ -371,13 +398,16 @@ def evaluate_main(argv: Sequence[str]) -> int:
         parser.error(f"--render: {args.render} is also the --output JSON file")
     if args.render:
         check_image_format(parser, args.render)
-    policy, env_config, layout, kind = load_policy(args.path, args.deterministic, args.seed)
+    policy, run_env_config, layout, kind, scope = load_policy(args.path, args.deterministic, args.seed)
+    env_config = evaluation_env_config(run_env_config, args.config, args.set)
+    check_scope(scope, env_config, f"the policy of {args.path}")
     references = evaluate(policy, env_config, layout, args.episodes, args.seed)
     report = {
         "path": str(args.path), "backend": kind, "layout": layout, "episodes": args.episodes, "seed": args.seed,
         "deterministic": bool(args.deterministic), "policy": references["policy"], **references["references"],
         **{key: value for key, value in references.items() if key not in ("policy", "references")},
         "env_config": as_dict(env_config),
+        "changed_from_run": {k: v for k, v in as_dict(env_config).items() if as_dict(run_env_config)[k] != v},
     }
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(report, indent=2) + "\n")

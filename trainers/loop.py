@@ -44,6 +44,7 @@ from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
 from trainers.parallel import LearnerGroup
+from trainers.policy_scope import policy_scope
 from trainers.ppo import PPOLearner
 from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
@@ -388,6 +389,7 @@ class TrainingRun:
         payload = {
             "format": FORMAT, "version": VERSION,
             "train_config": as_dict(self.cfg), "env_config": as_dict(self.env_config), "agents": list(self.agents),
+            "policy_scope": scope_of(self.cfg, self.env_config),
             "learners": self.group.state_dicts(),
             "loop": self.state.to_payload(self.wall_time_s()),
             "env": to_storable(self.sim.get_state()),
@@ -509,3 +511,8 @@ def load_learners(path: str | Path) -> tuple[dict[str, Learner], TrainConfig, En
         raise CheckpointError(f"checkpoint {checkpoint['path']} does not fit its own configuration: "
                               f"{str(err).splitlines()[0][:300]}") from None
     return learners, train_config, env_config
+
+
+def scope_of(train_config: TrainConfig, env_config: EnvConfig) -> dict[str, Any]:
+    """What the policy of a run with these configs can act on (:func:`trainers.policy_scope.policy_scope`)."""
+    return policy_scope(env_config, train_config.layout)
