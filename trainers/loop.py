@@ -49,6 +49,7 @@ from trainers.ppo import PPOLearner
 from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
+from uav_marl.curriculum import DataCurriculum
 from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector, power_entries
 
 # Fields that may differ between a checkpoint and the run resuming it.
@@ -164,11 +165,7 @@ def potential_shaping(remaining_before: np.ndarray, remaining_after: np.ndarray,
 def curriculum_data_bits(cfg: TrainConfig, data_bits: float, spent: float) -> float:
     """U of the training episodes after ``spent`` (0..1) of the budget: ``curriculum_data_fraction``
     of ``data_bits`` at the start, growing linearly to ``data_bits`` at ``curriculum_budget_fraction``."""
-    progress = spent / cfg.curriculum_budget_fraction
-    if progress >= 1.0:  # exactly the env's U from here on, whatever the rounding below
-        return data_bits
-    start = cfg.curriculum_data_fraction
-    return data_bits * (start + (1.0 - start) * progress)
+    return data_bits * DataCurriculum(cfg.curriculum_data_fraction, cfg.curriculum_budget_fraction).fraction(spent)
 
 
 def make_policy(learners: Mapping[str, Learner], deterministic: bool = True, seed: int = 0) -> Policy:

@@ -19,6 +19,15 @@ STEP_INFO_ARRAYS = ("rate_bps", "delivered_bits", "remaining_bits", "cnr", "chan
                     "quality", "energy_j", "user_utility", "utility_weight")
 
 
+def make_config(config: EnvConfig | dict | None = None, max_cycles: int | None = None, **overrides: Any) -> EnvConfig:
+    """The EnvConfig of ``config`` (an EnvConfig, a mapping of its fields or None) with keyword
+    ``overrides`` of its fields; ``max_cycles`` sets T_max = max_cycles * t_slot."""
+    base = config if isinstance(config, EnvConfig) else from_mapping(EnvConfig, config)
+    if max_cycles is not None:
+        overrides["max_time_s"] = int(max_cycles) * base.slot_s
+    return base.replace(**overrides) if overrides else base
+
+
 class UAVSemComEnv(ParallelEnv):
     """UAV-assisted semantic data collection with hybrid actions (Si et al., GLOBECOM 2023).
 
@@ -104,7 +113,8 @@ class UAVSemComEnv(ParallelEnv):
     ## Version history
 
     - v0: first release. Later, without changing any episode: the EnvConfig field `layout_seed`
-      became `placement_seed` ("layout" names the agents only).
+      became `placement_seed` ("layout" names the agents only); `observation_spaces` /
+      `action_spaces` dicts and a runtime `set_data_fraction` (the data curriculum, default 1) added.
     """
 
     metadata = {"render_modes": ["human", "rgb_array", "ansi"], "name": ENV_NAME,
@@ -118,19 +128,16 @@ class UAVSemComEnv(ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not allowed; expected None or one of "
                              f"{self.metadata['render_modes']}")
-        if isinstance(config, EnvConfig):
-            base = config
-        else:
-            base = from_mapping(EnvConfig, config)
-        if max_cycles is not None:
-            overrides["max_time_s"] = int(max_cycles) * base.slot_s
-        self.config = base.replace(**overrides) if overrides else base
+        self.config = make_config(config, max_cycles, **overrides)
         self.layout = layout
         self.render_mode = render_mode
         self.core = UAVSemComVector(1, layout, self.config, autoreset=False, engine=engine)
         self.possible_agents = list(LAYOUTS[layout])
         self.agents: list[str] = []
         self.state_space = self.core.state_space
+        # PettingZoo's attribute form of the spaces, for libraries that read the dicts.
+        self.observation_spaces = {a: self.core.observation_space(a) for a in self.possible_agents}
+        self.action_spaces = {a: self.core.action_space(a) for a in self.possible_agents}
         self._trail: list[np.ndarray] = []
         self._last_info: dict[str, Any] | None = None
         self._renderer: rendering.HumanWindow | None = None
@@ -142,6 +149,16 @@ class UAVSemComEnv(ParallelEnv):
     def action_space(self, agent: str) -> spaces.Space:
         """The same space object on every call (built once by the core)."""
         return self.core.action_space(agent)
+
+    @property
+    def data_fraction(self) -> float:
+        """U of the episodes now as a fraction of ``config.data_bits`` (1, the paper's, by default)."""
+        return self.core.data_fraction
+
+    def set_data_fraction(self, fraction: float) -> None:
+        """Set U to ``fraction`` (0, 1] of ``config.data_bits`` from now on: the data curriculum of
+        :mod:`uav_marl.curriculum` (a running episode keeps its remaining data, capped at the new U)."""
+        self.core.set_data_fraction(fraction)
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         obs, _ = self.core.reset(seed=seed)

@@ -47,6 +47,47 @@ GYM_ID = "uav_marl/UAVSemComCentral-v0"
 OBSERVATIONS = ("state", "concat")
 
 
+class FlatActionCodec:
+    """The flat ``Box`` action of the centralised view and its decoding into every agent's action,
+    for a batch of B actions at once (the rule of the module docstring).
+
+    Args:
+        agent_spaces: the agents' action spaces (channel agent first), as the env's.
+        num_users: N.
+        num_channels: M.
+    """
+
+    def __init__(self, agent_spaces: spaces.Dict, num_users: int, num_channels: int) -> None:
+        self.agents = tuple(agent_spaces.keys())
+        self._n, self._m = num_users, num_channels
+        self._joint = isinstance(agent_spaces[CHANNEL_AGENT], spaces.Discrete)
+        self._box_agents = [a for a in self.agents if a != CHANNEL_AGENT]
+        self._box_sizes = [int(agent_spaces[a].shape[0]) for a in self._box_agents]
+        self.space = spaces.Box(-1.0, 1.0, (num_users + sum(self._box_sizes),), np.float32)
+        self._channel_bins = np.full(num_users, num_channels + 1, dtype=np.int64)
+
+    def decode(self, flat: np.ndarray) -> dict[str, np.ndarray]:
+        """Each agent's (B, ...) action of (B, D) flat actions: channel indices (or the joint code)
+        as int64, the Box agents' entries as float32 (the env clips them)."""
+        flat = np.asarray(flat, dtype=np.float64)
+        if flat.ndim != 2 or flat.shape[1] != self.space.shape[0]:
+            raise ValueError(f"action has shape {flat.shape}; expected (B, {self.space.shape[0]})")
+        n = self._n
+        channel_part = flat[:, :n]
+        if not np.all(np.isfinite(channel_part)):
+            copy, bad = (int(i) for i in np.argwhere(~np.isfinite(channel_part))[0])
+            raise ValueError(f"action index {bad} (user {bad}'s channel) is {channel_part[copy, bad]} (copy {copy}); "
+                             f"NaN and inf are not allowed")
+        channels = box_to_index(channel_part, self._channel_bins)
+        out: dict[str, np.ndarray] = {CHANNEL_AGENT: joint_channel_code(channels, self._m) if self._joint
+                                      else channels}
+        start = n
+        for agent, size in zip(self._box_agents, self._box_sizes, strict=True):
+            out[agent] = flat[:, start:start + size].astype(np.float32)
+            start += size
+        return out
+
+
 class CentralisedEnv(gym.Env):
     """A ``gymnasium.Env`` over all agents of a layout (see the module docstring).
 
@@ -79,37 +120,18 @@ class CentralisedEnv(gym.Env):
             high = np.concatenate([p.high for p in parts]).astype(np.float32)
             self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.dict_action_space = spaces.Dict({a: self.env.action_space(a) for a in self.agents})
-        n, m = self.config.num_users, self.config.num_channels
-        self._box_agents = [a for a in self.agents if a != CHANNEL_AGENT]
-        self._box_sizes = [int(self.env.action_space(a).shape[0]) for a in self._box_agents]
-        if self.flatten:
-            self.action_space = spaces.Box(-1.0, 1.0, (n + sum(self._box_sizes),), np.float32)
-        else:
-            self.action_space = self.dict_action_space
-        self._channel_bins = np.full(n, m + 1, dtype=np.int64)
+        self.codec = FlatActionCodec(self.dict_action_space, self.config.num_users, self.config.num_channels)
+        self.action_space = self.codec.space if self.flatten else self.dict_action_space
         self._done = True
 
     # Actions -----------------------------------------------------------------------------------
     def unflatten_action(self, action: np.ndarray) -> dict[str, np.ndarray | int]:
         """The env's per-agent actions from a flat Box action (see the module docstring)."""
         flat = np.asarray(action, dtype=np.float64).reshape(-1)
-        if flat.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {flat.shape}; expected {self.action_space.shape}")
-        n = self.config.num_users
-        if not np.all(np.isfinite(flat[:n])):
-            bad = int(np.flatnonzero(~np.isfinite(flat[:n]))[0])
-            raise ValueError(f"action index {bad} (user {bad}'s channel) is {flat[bad]}; NaN and inf are not allowed")
-        channels = box_to_index(flat[:n], self._channel_bins)
-        out: dict[str, Any] = {}
-        if isinstance(self.env.action_space(CHANNEL_AGENT), spaces.Discrete):
-            out[CHANNEL_AGENT] = int(joint_channel_code(channels, self.config.num_channels))
-        else:
-            out[CHANNEL_AGENT] = channels
-        start = n
-        for agent, size in zip(self._box_agents, self._box_sizes, strict=True):
-            out[agent] = flat[start:start + size].astype(np.float32)
-            start += size
-        return out
+        if flat.shape != self.codec.space.shape:
+            raise ValueError(f"action has shape {flat.shape}; expected {self.codec.space.shape}")
+        batched = self.codec.decode(flat[None])
+        return {agent: (int(value[0]) if value.ndim == 1 else value[0]) for agent, value in batched.items()}
 
     def to_env_actions(self, action: Any) -> dict[str, Any]:
         if self.flatten:

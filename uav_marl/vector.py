@@ -35,6 +35,7 @@ from uav_marl.actions import (
     power_from_action,
 )
 from uav_marl.config import EnvConfig, from_mapping
+from uav_marl.curriculum import check_data_fraction
 
 LAYOUTS: dict[str, tuple[str, ...]] = {
     "hybrid": (CHANNEL_AGENT, CONTINUOUS_AGENT),
@@ -166,6 +167,7 @@ class UAVSemComVector:
             raise TypeError(f"config: expected an EnvConfig, a mapping of its fields or None, got "
                             f"{type(config).__name__}")
         self.config = config if config is not None else EnvConfig()
+        self.full_data_bits = self.config.data_bits  # what data_fraction 1 means (set_data_bits changes config)
         self.layout = check_layout(layout)
         self.num_envs = int(num_envs)
         self.autoreset = autoreset
@@ -224,6 +226,15 @@ class UAVSemComVector:
                                                    self._cnr_offset)
         self.remaining_bits = np.minimum(self.remaining_bits, self.config.data_bits)
 
+    @property
+    def data_fraction(self) -> float:
+        """U of the episodes now, as a fraction of the constructor's ``config.data_bits`` (1 = the paper's U)."""
+        return self.config.data_bits / self.full_data_bits
+
+    def set_data_fraction(self, fraction: float) -> None:
+        """:meth:`set_data_bits` at ``fraction`` (0, 1] of the constructor's U (uav_marl.curriculum)."""
+        self.set_data_bits(self.full_data_bits * check_data_fraction(fraction))
+
     # Episode control ---------------------------------------------------------------------------
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Reset every copy. ``seed`` int s seeds copy i with s + i; a sequence gives one seed per copy."""
@@ -231,6 +242,19 @@ class UAVSemComVector:
             self._seed(seed)
         self._needs_reset = False
         return self._start_copies(self._all), {}
+
+    def reset_copies(self, indices: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+        """Start new episodes in the copies ``indices`` only, each from its own generator as a single
+        env's ``reset()`` without a seed would; the other copies are untouched. For adapters that
+        reset finished copies themselves (``autoreset=False``). Returns each agent's (len(indices), obs)
+        observations of those copies."""
+        self.require_started("reset_copies")
+        idx = np.unique(np.asarray(indices, dtype=np.int64).reshape(-1))
+        if idx.size and (idx[0] < 0 or idx[-1] >= self.num_envs):
+            raise ValueError(f"indices: expected copies in [0, {self.num_envs - 1}], got {np.asarray(indices)!r}")
+        self._needs_reset = False
+        observations = self._start_copies(idx) if idx.size else self._observations()
+        return {agent: obs[idx] for agent, obs in observations.items()}
 
     def require_started(self, call: str) -> None:
         """RuntimeError unless an episode was started (reset or set_state): before, the state is zeros."""
