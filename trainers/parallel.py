@@ -29,7 +29,6 @@ every later call raises, and :meth:`LearnerGroup.close` stops the workers withou
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import multiprocessing
 import pickle
 import signal
@@ -45,6 +44,7 @@ import torch
 
 from trainers.learner import Learner
 from trainers.ppo import PPOLearner
+from trainers.rundir import die_with_parent
 
 
 def observe_slot(learner: Learner, utility: tuple[np.ndarray, np.ndarray] | None, *outcome: Any) -> None:
@@ -68,7 +68,6 @@ REQUESTS: dict[str, tuple[Callable[..., Any], bool]] = {
 #: (hybrid: the channel agent's update takes about 20 ms more than the continuous agent's). Measured,
 #: hybrid, 4 alternating pairs: 17.0k env-steps/s (median) with 2 ms, 18.2k with 20 ms.
 SPIN_S = 0.02
-_PR_SET_PDEATHSIG = 1  # from linux/prctl.h
 
 
 def _wait(conn: Connection) -> None:
@@ -82,19 +81,13 @@ def _wait(conn: Connection) -> None:
         pass
 
 
-def _die_with_parent() -> None:
-    """Ask Linux to kill this process when its parent dies, whatever it is doing then."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-
-
 def _serve(conn: Connection, learners: dict[str, Learner], main_ends: list[Connection]) -> None:
     """A worker's loop: a list of (request, agent, args) in; if any of them is answered, the list of
     their ("ok", value) or ("error", traceback) out, in order. A failure ends the worker's work: every
     later answer is that error. Empty bytes or a closed pipe end the loop; Ctrl-C and SIGTERM are the
     main process's to handle. ``main_ends`` are the main process's ends of the pipes, which the fork
     copied: closed here, so that the main process's end of this pipe closes with it."""
-    _die_with_parent()
+    die_with_parent()
     for end in main_ends:
         end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -14,15 +14,18 @@ job run directories are held, and cleaned, by their own jobs, and a run director
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import fcntl
 import os
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 LOCK_NAME = ".lock"
 SIGTERM_EXIT_STATUS = 128 + signal.SIGTERM  # what a shell reports for a process ended by SIGTERM
+_PR_SET_PDEATHSIG = 1  # from linux/prctl.h
 
 # Directories this process holds, with their lock files' descriptors: a nested hold (train() inside
 # `uav-marl train`, which holds the directory first) must not lock itself out (flock locks of two opens
@@ -41,6 +44,24 @@ def _forget_locks_in_child() -> None:
 
 
 os.register_at_fork(after_in_child=_forget_locks_in_child)
+
+
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """Ask Linux to kill this process (SIGKILL) when the thread that started it dies, whatever it is
+    doing then, so that a worker never outlives its killed parent holding a lock. With ``parent_pid``,
+    a process whose parent died before the request (it has been re-parented) exits at once."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def wait_until_released(directory: Path, timeout_s: float) -> None:
+    """Wait up to ``timeout_s`` for another process to let go of ``directory`` (a worker of a killed
+    sweep, being killed with it, releases its job's lock a moment after its parent died)."""
+    deadline = time.monotonic() + timeout_s
+    while lock_holder(directory) is not None and time.monotonic() < deadline:
+        time.sleep(0.05)
 
 
 class DirectoryInUse(RuntimeError):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import signal
 import sys
 import threading
@@ -10,13 +11,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from trainers.checkpoint import WriteError
 from trainers.experiments.claims import claims_markdown, evaluate_claims, figure_tables
 from trainers.experiments.jobs import make_jobs
-from trainers.experiments.plots import plot_experiment
-from trainers.experiments.runner import run_experiment
-from trainers.experiments.spec import EXPERIMENTS, load_experiment
-from trainers.experiments.store import HistoryFileError, RunsFileError, read_runs, write_summary
-from trainers.experiments.summary import matching_runs, summarise_experiment
+from trainers.experiments.runner import run_experiment, write_outputs
+from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, Experiment, load_experiment
+from trainers.experiments.store import HistoryFileError, RunsFileError, read_runs
 from trainers.rundir import DirectoryInUse, hold_directory
 from uav_marl.config import ConfigError
 
@@ -57,6 +57,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RunsFileError, HistoryFileError, DirectoryInUse) as err:
         print(f"uav-marl experiment: {err}", file=sys.stderr)
         return 2
+    except WriteError as err:
+        print(f"uav-marl experiment: {err}; run the same command again to resume", file=sys.stderr)
+        return 1
     finally:
         signal.signal(signal.SIGTERM, previous)
 
@@ -102,19 +105,31 @@ def _main(argv: Sequence[str] | None = None) -> int:
             continue
         if args.plot_only:
             with hold_directory(out_dir, "results folder"):  # a sweep there would rewrite both files meanwhile
-                rows = summarise_experiment(experiment, out_dir)
-                write_summary(out_dir / "summary.csv", rows)
-                plot_experiment(experiment, rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
+                write_outputs(experiment, out_dir)
             print(f"{name}: wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
             continue
+        missing = missing_extra(experiment)
+        if missing:
+            print(missing, file=sys.stderr)
+            return 2
         report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
+        wrote = (f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}" if report["summary_written"]
+                 else "every learner job failed: no summary.csv or figure.png written")
         print(f"{name}: {report['ran']} jobs ran, {report['skipped']} already done, "
               f"{report['reused']} copied from sibling experiments, "
-              f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; "
-              f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}")
+              f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; {wrote}")
         if report["failures"]:
             status = 1
     return status
+
+
+def missing_extra(experiment: Experiment) -> str | None:
+    """The one line that refuses a sweep with learner jobs where torch is not installed, or None."""
+    learners = [method for method in experiment.spec.methods if method in RL_METHODS]
+    if not learners or importlib.util.find_spec("torch") is not None:
+        return None
+    return (f"uav-marl experiment {experiment.spec.name}: its learners ({', '.join(learners)}) need the training "
+            f"extra (torch): pip install 'uav-marl[train]'")
 
 
 if __name__ == "__main__":

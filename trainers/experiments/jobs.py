@@ -17,6 +17,7 @@ import numpy as np
 
 from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment, layout_of, train_config_class
 from trainers.experiments.store import HISTORIES, fmt_x, history_rows, write_history
+from trainers.rundir import wait_until_released
 from uav_marl import physics
 from uav_marl.actions import best_model_scale
 from uav_marl.baselines import BASELINES
@@ -203,7 +204,9 @@ def _train(job: Job, env: EnvConfig, run_dir: Path) -> tuple[Any, list[dict[str,
 
     # Jobs run side by side, one per core (_set_single_thread): no learner worker processes beside them.
     config = from_mapping(train_config_class(), job.train).replace(learner_workers=0)
-    # The run directory is named by the job's hash: an interrupted job resumes from its checkpoint.
+    # The run directory is named by the job's hash: an interrupted job resumes from its checkpoint. A worker
+    # of a sweep killed just before may hold it for a moment longer, while it dies with its sweep.
+    wait_until_released(run_dir, timeout_s=10.0)
     result = train(config, env, out_dir=run_dir, resume=True, progress=False)
     history = dict(result.history)
     history["wall_time_s"] = episode_wall_times(history["global_step"], result.updates)

@@ -3,11 +3,13 @@ and energy against lambda, and training curves."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from trainers.checkpoint import write_atomically
 from trainers.experiments.spec import BASELINE_METHODS, LABELS, REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import to_float
 from trainers.experiments.summary import summary_row, time_to_planner_rows
@@ -79,9 +81,10 @@ def plot_experiment(experiment: Experiment, rows: list[dict[str, Any]], path: Pa
         ax.grid(True, alpha=0.3)
     fig.text(0.99, 0.01, _footnote(experiment, rows), ha="right", va="bottom", fontsize=6.5, color="0.35")
     fig.tight_layout(rect=(0, 0.03, 1, 1))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    image = io.BytesIO()
+    fig.savefig(image, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
+    write_atomically(path, image.getvalue())
 
 
 def _footnote(experiment: Experiment, rows: list[dict[str, Any]]) -> str:

@@ -13,23 +13,28 @@ from typing import Any
 
 from trainers.experiments.jobs import Job, make_jobs, run_job
 from trainers.experiments.plots import plot_experiment
-from trainers.experiments.spec import REFERENCE_METHODS, Experiment
+from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import HISTORIES, append_run, fmt_x, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
-from trainers.rundir import hold_directory
+from trainers.rundir import die_with_parent, hold_directory
 
 
-def _init_worker() -> None:
+def _init_worker(parent_pid: int) -> None:
+    # A worker that outlived a killed sweep would finish its job holding the job's lock, then wait forever.
+    die_with_parent(parent_pid)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
 
 
 def run_experiment(experiment: Experiment, out_root: str | Path = "results", jobs: int = 1,
                    progress: bool = True) -> dict[str, Any]:
-    """Run the experiment's pending jobs, then write summary.csv and figure.png.
+    """Run the experiment's pending jobs, then write summary.csv and figure.png (atomically), unless
+    every learner job that ran failed: those files would show the baselines alone as the figure.
 
-    Returns a dict with the out dir, the number of jobs, how many ran, how many were skipped and
-    the failures (label, error) of jobs that raised (those get no row and re-run next time).
+    Returns a dict with the out dir, the number of jobs, how many ran, how many were skipped, the
+    failures (label, error) of jobs that raised (those get no row and re-run next time) and whether
+    the summary was written. A runs.csv that cannot be written (a full disk) stops the sweep with a
+    WriteError; the rows already there stay.
     """
     out_dir = Path(out_root) / experiment.spec.name
     # One sweep per results folder: two would append every job twice (DirectoryInUse for the second).
@@ -76,12 +81,21 @@ def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - started
+    failed = {label for label, _ in failures}
+    learners = [job for job in pending if job.method in RL_METHODS]
+    summary_written = not (learners and all(job.label in failed for job in learners))
+    if summary_written:
+        write_outputs(experiment, out_dir)
+    return {"out_dir": out_dir, "jobs": len(all_jobs), "ran": len(pending) - len(failures),
+            "skipped": len(all_jobs) - len(pending) - len(reused), "reused": len(reused), "failures": failures,
+            "elapsed_s": elapsed, "summary_written": summary_written}
+
+
+def write_outputs(experiment: Experiment, out_dir: Path) -> None:
+    """summary.csv and figure.png from the rows under ``out_dir``, each written atomically."""
     summary_rows = summarise_experiment(experiment, out_dir)
     write_summary(out_dir / "summary.csv", summary_rows)
     plot_experiment(experiment, summary_rows, out_dir / "figure.png", matching_runs(experiment, out_dir))
-    return {"out_dir": out_dir, "jobs": len(all_jobs), "ran": len(pending) - len(failures),
-            "skipped": len(all_jobs) - len(pending) - len(reused), "reused": len(reused), "failures": failures,
-            "elapsed_s": elapsed}
 
 
 def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[str]:
@@ -121,7 +135,9 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
 def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any) -> None:
     """Run jobs in ``workers`` spawned processes; rows are written here, by one writer, as jobs end."""
     context = multiprocessing.get_context("spawn")
-    executor = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker)
+    # The workers are started by this thread (submit), whose end they die with (see die_with_parent).
+    executor = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                                   initargs=(os.getpid(),))
     futures: dict[Future, Job] = {}
     try:
         for job in pending:

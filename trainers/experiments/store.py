@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import gzip
+import io
 import math
 import os
 import warnings
@@ -20,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from trainers.checkpoint import WriteError, os_error_text, write_atomically
 
 RUN_FIELDS = ("experiment", "method", "x", "seed", "config_hash", "mission_time_s", "mission_time_std",
               "mission_time_ci95", "success_rate", "eta", "quality", "energy_j", "train_episodes",
@@ -160,12 +163,21 @@ def read_runs(path: Path) -> list[dict[str, str]]:
 def append_run(path: Path, row: dict[str, Any]) -> None:
     """Append one job's row and fsync. A number that read_runs would skip (inf of any type, a string
     such as 'inf', 'nan' or 'abc') is a ValueError naming the column, and nothing is written; a float
-    NaN is written as a missing value."""
+    NaN is written as a missing value. A write that fails (a full disk) is a WriteError naming the
+    file: the rows before it stay, and a row cut short is skipped on reading (its job runs again)."""
     cells = {key: _fmt(row.get(key)) for key in RUN_FIELDS}
     for key in INTEGER_RUN_FIELDS + NUMBER_RUN_FIELDS:
         problem = _number_cell_problem(key, cells[key])
         if problem is not None:
             raise ValueError(f"{path}: {problem}; the row of job {row.get('config_hash')} is not written")
+    try:
+        _append_cells(path, cells)
+    except OSError as err:
+        raise WriteError(f"cannot write {path}: {os_error_text(err)}; the rows of the jobs before are "
+                         f"intact") from None
+
+
+def _append_cells(path: Path, cells: dict[str, str]) -> None:
     new = not path.exists() or path.stat().st_size == 0
     if not new:
         with path.open("rb") as f:
@@ -198,10 +210,12 @@ def _fmt(value: Any) -> str:
 
 
 def write_summary(path: Path, rows: list[dict[str, Any]]) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
-        writer.writeheader()
-        writer.writerows({k: _fmt(r[k]) for k in SUMMARY_FIELDS} for r in rows)
+    """summary.csv, written atomically (a full disk leaves the previous one: a WriteError)."""
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=SUMMARY_FIELDS)
+    writer.writeheader()
+    writer.writerows({k: _fmt(r[k]) for k in SUMMARY_FIELDS} for r in rows)
+    write_atomically(path, text.getvalue().encode())
 
 
 def read_summary(path: Path) -> list[dict[str, Any]]:

@@ -1,0 +1,139 @@
+"""Faults of an experiment's sweep (issue 29): a killed sweep's workers, a core-only install, every
+learner job failing, a full disk."""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from trainers.experiments import cli, runner, spec
+from trainers.rundir import lock_holder
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _children(pid: int) -> list[int]:
+    """PIDs whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_workers_of_a_killed_sweep_die_with_it_and_let_go_of_their_jobs(tmp_path):
+    sweep = subprocess.Popen([sys.executable, "-m", "trainers.experiments.cli", "users", "--quick", "--jobs", "2",
+                              "--episodes", "100000", "--out", str(tmp_path), "--no-progress"],
+                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 90
+        held: list[Path] = []
+        while not held and time.monotonic() < deadline:  # until a worker trains, holding its job's lock
+            time.sleep(0.1)
+            held = [p.parent for p in (tmp_path / "users" / "runs").glob("*/.lock") if lock_holder(p.parent)]
+        assert held, "no job started within 90 s"
+        workers = _children(sweep.pid)  # the pool's workers and multiprocessing's resource tracker
+        assert len(workers) >= 2, workers
+        sweep.kill()
+        sweep.wait()
+        deadline = time.monotonic() + 10
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [pid for pid in workers if _alive(pid)], "processes of the killed sweep live on"
+        assert [lock_holder(d) for d in held] == [None] * len(held)
+    finally:
+        for pid in [sweep.pid, *workers]:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_a_sweep_with_learners_is_refused_in_one_line_without_torch(tmp_path):
+    code = ("import sys; sys.modules['torch'] = None\n"  # `import torch` fails as on a core-only install
+            "from trainers.experiments.cli import main\n"
+            f"sys.exit(main(['users', '--quick', '--out', {str(tmp_path)!r}, '--no-progress']))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == ("uav-marl experiment users: its learners (hybrid, ep, triple, hybrid_long) need the "
+                           "training extra (torch): pip install 'uav-marl[train]'\n")
+    assert not (tmp_path / "users").exists()
+
+
+def test_no_summary_or_figure_from_a_sweep_whose_learner_jobs_all_failed(tmp_path, monkeypatch):
+    experiment = spec.load_experiment("users", quick=True, methods=["hybrid", "greedy"], sweep_values=[4], seeds=1)
+    real = runner.run_job
+
+    def learners_fail(job, out_dir):
+        if job.method in spec.RL_METHODS:
+            raise ModuleNotFoundError("No module named 'torch'")
+        return real(job, out_dir)
+
+    monkeypatch.setattr(runner, "run_job", learners_fail)
+    report = runner.run_experiment(experiment, tmp_path, progress=False)
+    out = tmp_path / "users"
+    assert not (out / "summary.csv").exists() and not (out / "figure.png").exists()
+    assert report["summary_written"] is False and [label for label, _ in report["failures"]] == ["hybrid x=4 seed=0"]
+    assert len((out / "runs.csv").read_text().splitlines()) == 2  # the header and greedy's row
+
+
+def _baseline_spec(tmp_path: Path, seeds: int) -> Path:
+    """An experiment file: Fig. 4's quick profile with two baselines only (no training, seconds)."""
+    data = yaml.safe_load((spec.EXPERIMENT_DIR / "users.yaml").read_text())
+    quick = data.pop("quick")
+    data.update(name="users", methods=["greedy", "hover"], sweep_values=[4], seeds=seeds, eval_episodes=2,
+                env={**data["env"], **quick["env"]})
+    path = tmp_path / f"baselines{seeds}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _fsync_fails_for(name: str):
+    real = os.fsync
+
+    def fsync(fd):
+        if Path(os.readlink(f"/proc/self/fd/{fd}")).name.startswith(name):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    return fsync
+
+
+@pytest.mark.parametrize("full", ["runs.csv", "summary.csv"])
+def test_a_full_disk_during_a_sweep_is_one_line_and_keeps_the_previous_summary(full, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "results"
+    base = ["--out", str(out), "--no-progress"]
+    assert cli.main(["users", "--config", str(_baseline_spec(tmp_path, 1)), *base]) == 0
+    summary = (out / "users" / "summary.csv").read_bytes()
+    runs = (out / "users" / "runs.csv").read_bytes()
+    capsys.readouterr()
+    monkeypatch.setattr(os, "fsync", _fsync_fails_for(full))
+    assert cli.main(["users", "--config", str(_baseline_spec(tmp_path, 2)), *base]) == 1
+    path = out / "users" / full
+    intact = ("the rows of the jobs before are intact" if full == "runs.csv"
+              else "the previous summary.csv is intact")
+    assert capsys.readouterr().err == (f"uav-marl experiment: cannot write {path}: No space left on device "
+                                       f"(ENOSPC); {intact}; run the same command again to resume\n")
+    assert (out / "users" / "summary.csv").read_bytes() == summary
+    assert (out / "users" / "runs.csv").read_bytes().startswith(runs)
+    assert not list((out / "users").glob("*.tmp"))
