@@ -1,9 +1,9 @@
 """The ``uav-marl`` command line: one front end for every command and both training backends.
 
-``baseline`` runs :mod:`uav_marl.cli`; ``train`` (native or ``--backend rllib``) and ``evaluate``
-live here; ``experiment`` is :mod:`trainers.experiments.cli`. Importing this module needs neither
-torch nor Ray (``uav-marl baseline`` works on a core-only install); ``train`` and ``evaluate``
-import torch when they run.
+``baseline`` runs :mod:`uav_marl.cli`; ``train`` (native or ``--backend rllib``) lives here,
+``evaluate`` in :mod:`trainers.evaluate_cli`, ``experiment`` in :mod:`trainers.experiments.cli`.
+Importing this module needs neither torch nor Ray (``uav-marl baseline`` works on a core-only
+install); ``train`` and ``evaluate`` import torch when they run.
 """
 
 from __future__ import annotations
@@ -12,17 +12,13 @@ import argparse
 import dataclasses
 import difflib
 import importlib.util
-import json
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, WriteError, find_checkpoint, load_checkpoint
+from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, WriteError, load_checkpoint
 from trainers.config import (
     RLLIB_BASE_VALUES,
     TrainConfig,
@@ -31,13 +27,11 @@ from trainers.config import (
     layout_from_flags,
     load_train_yaml,
 )
-from trainers.policy_scope import check_scope, policy_scope
-from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint, read_checkpoint_meta
+from trainers.rllib.checkpoints import is_checkpoint, read_checkpoint_meta
 from trainers.rundir import LOCK_NAME, DirectoryInUse, hold_directory, in_use_message, lock_holder
 from uav_marl import __version__
 from uav_marl.cli import baseline_main
-from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping, load_yaml
-from uav_marl.evaluation import evaluate, format_references, format_summary
+from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml
 from uav_marl.vector import LAYOUTS
 
 # ---------------------------------------------------------------------------------------------
@@ -265,164 +259,6 @@ def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
     return 0
 
 
-
-# ---------------------------------------------------------------------------------------------
-# evaluate
-# ---------------------------------------------------------------------------------------------
-def evaluate_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uav-marl evaluate",
-                                description="Evaluate a trained run (or checkpoint), the greedy baseline and the "
-                                            "planner on the same episodes; prints a summary and writes JSON.")
-    p.add_argument("path", metavar="RUN_DIR_OR_CHECKPOINT")
-    p.add_argument("--episodes", type=int, default=100,
-                   help="evaluation episodes, the same seeded ones for the policy and the baselines (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="episode i is seeded with seed + i (every policy)")
-    p.add_argument("--config", metavar="FILE",
-                   help="evaluate on another EnvConfig: a YAML file of EnvConfig fields (or a train YAML's env "
-                        "part) whose keys replace the run's own values")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="change one EnvConfig field of the evaluation (after --config; repeatable), e.g. "
-                        "--set placement_seed=3 or --set num_users=8")
-    p.add_argument("--deterministic", action="store_true",
-                   help="act with the mode of each policy (default: sample from it)")
-    p.add_argument("--render", metavar="OUT.png", help="draw the first episode's trajectory into a PNG file")
-    p.add_argument("--output", metavar="FILE.json",
-                   help="where to write the JSON (default: evaluation.json in the run directory)")
-    p.add_argument("--overwrite", action="store_true", help="replace the JSON file if it exists")
-    p.add_argument("--json", action="store_true", help="print the JSON instead of the summary lines")
-    return p
-
-
-def load_policy(path: str, deterministic: bool, seed: int) -> tuple[Any, EnvConfig, str, str, dict[str, Any]]:
-    """(policy, env config, layout, kind, scope) for a native run/checkpoint or, failing that, an RLlib
-    one; the scope is what the policy can act on (:mod:`trainers.policy_scope`)."""
-    from trainers.loop import load_learners, make_policy, scope_of
-
-    target = Path(path)
-    native_error: CheckpointError | None = None
-    if find_checkpoint(target) is not None:
-        try:
-            learners, train_config, env_config = load_learners(target)
-            return (make_policy(learners, deterministic, seed), env_config, train_config.layout, "native",
-                    scope_of(train_config, env_config))
-        except CheckpointError as err:
-            if target.is_dir() or target.suffix == ".pt":
-                raise
-            native_error = err
-    if not target.exists():
-        raise CheckpointError(f"{path}: no such file or directory")
-    if is_checkpoint(path):
-        policy, env_config, layout = policy_from_checkpoint(path, deterministic=deterministic, seed=seed)
-        return policy, env_config, layout, "rllib", policy_scope(env_config, layout)
-    if native_error is not None:
-        raise native_error
-    raise CheckpointError(f"{path} is not a run directory ({CHECKPOINT_NAME} missing) nor a checkpoint")
-
-
-def evaluation_env_config(run_config: EnvConfig, config_file: str | None, assignments: list[str]) -> EnvConfig:
-    """The run's EnvConfig, with the keys of ``config_file`` (EnvConfig fields, or a train YAML's env
-    part) and then the ``--set`` assignments (``KEY`` or ``env.KEY``) in its place."""
-    values = as_dict(run_config)
-    if config_file:
-        file_train, file_env = _config_file_values(config_file)
-        if file_train and not file_env:
-            raise ConfigError(f"--config: {config_file} holds no EnvConfig fields (evaluate changes the system, not "
-                              f"the training: give EnvConfig keys or a train YAML with an 'env' entry)")
-        values.update(file_env)
-    train_values: dict[str, Any] = {}
-    apply_set_options(assignments, train_values, values)
-    if train_values:
-        raise ConfigError(f"--set: {', '.join('train.' + k for k in train_values)}: evaluate changes EnvConfig "
-                          f"fields only (the policy's training is fixed)")
-    return from_mapping(EnvConfig, values)
-
-
-def render_episode(policy: Any, env_config: EnvConfig, layout: str, seed: int, path: str) -> None:
-    """Run episode 0 (seed ``seed``, as in the evaluation) and draw its trajectory into ``path``."""
-    import matplotlib.image
-
-    from uav_marl.render import Snapshot, rgb_array
-    from uav_marl.vector import UAVSemComVector
-
-    sim = UAVSemComVector(1, layout, env_config, autoreset=False)
-    obs, _ = sim.reset(seed=seed)
-    trail = [sim.uav_xy_m[0].copy()]
-    info: dict[str, Any] = {}
-    while True:
-        obs, _, terminated, truncated, info = sim.step(policy(obs, sim))
-        trail.append(sim.uav_xy_m[0].copy())
-        if terminated[0] or truncated[0]:
-            break
-    single = {k: np.asarray(v)[0] for k, v in info.items() if k in ("channel", "power_w", "eta", "rate_bps")}
-    image = rgb_array(Snapshot.from_core(sim, 0, trail, single))
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    matplotlib.image.imsave(path, image)
-
-
-def unwritable_file_reason(path: Path) -> str | None:
-    """Why ``path`` cannot be written as a new or replaced file (its missing folders made), or None."""
-    if path.is_dir():
-        return "is a directory"
-    folder = next(p for p in (path.parent, *path.parent.parents) if p.exists())
-    if not folder.is_dir():
-        return f"cannot be created: {folder} is a file, not a folder"
-    if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        return "is not writable"
-    return None
-
-
-def check_image_format(parser: argparse.ArgumentParser, path: str) -> None:
-    """parser.error unless matplotlib can write an image named ``path`` (by its suffix)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    formats = FigureCanvasAgg.get_supported_filetypes()
-    if Path(path).suffix.lstrip(".").lower() not in formats:
-        parser.error(f"--render: {path} needs one of the suffixes {', '.join('.' + f for f in sorted(formats))}")
-
-
-def evaluate_main(argv: Sequence[str]) -> int:
-    parser = evaluate_parser()
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
-    target = Path(args.path)
-    output = Path(args.output) if args.output else (target if target.is_dir() else target.parent) / "evaluation.json"
-    # Checked before the evaluation, which can take long, rather than when its results are written.
-    for flag, path in (("--output", output), ("--render", Path(args.render) if args.render else None)):
-        problem = path is not None and unwritable_file_reason(path)
-        if problem:
-            parser.error(f"{flag}: {path} {problem}")
-    if output.exists() and not args.overwrite:
-        parser.error(f"{output} exists (an earlier evaluation); pass --overwrite to replace it or --output FILE.json")
-    if args.render and Path(args.render).resolve() == output.resolve():
-        parser.error(f"--render: {args.render} is also the --output JSON file")
-    if args.render:
-        check_image_format(parser, args.render)
-    policy, run_env_config, layout, kind, scope = load_policy(args.path, args.deterministic, args.seed)
-    env_config = evaluation_env_config(run_env_config, args.config, args.set)
-    check_scope(scope, env_config, f"the policy of {args.path}")
-    references = evaluate(policy, env_config, layout, args.episodes, args.seed)
-    report = {
-        "path": str(args.path), "backend": kind, "layout": layout, "episodes": args.episodes, "seed": args.seed,
-        "deterministic": bool(args.deterministic), "policy": references["policy"], **references["references"],
-        **{key: value for key, value in references.items() if key not in ("policy", "references")},
-        "env_config": as_dict(env_config),
-        "changed_from_run": {k: v for k, v in as_dict(env_config).items() if as_dict(run_env_config)[k] != v},
-    }
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(report, indent=2) + "\n")
-    if args.render:
-        render_episode(policy, env_config, layout, args.seed, args.render)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        mode = "deterministic" if args.deterministic else "stochastic"
-        print(format_summary(f"trained ({layout}, {mode})", report["policy"]))
-        print("\n".join(format_references("trained", references)))
-        print(f"wrote {output}" + (f" and {args.render}" if args.render else ""))
-    return 0
-
-
 # ---------------------------------------------------------------------------------------------
 # dispatch
 # ---------------------------------------------------------------------------------------------
@@ -445,6 +281,12 @@ def _experiment_main(argv: Sequence[str]) -> int:
     from trainers.experiments.cli import main as experiment_main
 
     return int(experiment_main(argv) or 0)
+
+
+def _evaluate_main(argv: Sequence[str]) -> int:
+    from trainers.evaluate_cli import evaluate_main
+
+    return evaluate_main(argv)
 
 
 def _with_torch(command: str, handler: Callable[[Sequence[str]], int], argv: Sequence[str]) -> int:
@@ -479,7 +321,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return baseline_main(rest)
         if command == "experiment":
             return _experiment_main(rest)
-        return _with_torch(command, train_main if command == "train" else evaluate_main, rest)
+        return _with_torch(command, train_main if command == "train" else _evaluate_main, rest)
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
