@@ -183,8 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         "duration_s": args.duration, "repeats": args.repeats, "python": platform.python_version(),
         "numpy": np.__version__, "numba": numba.__version__, "machine": platform.machine(),
         "threads": args.threads, "threading_layer": None,
-        # Whether the compiled draws take the fading dB with numpy's own log10 loop (else np.log10 in Python).
-        "db_in_draws": bool(kernel.NUMPY_LOG10_LOOP[0]),
+        # Whether the kernel engine draws the fading in numba (numba's normals checked to be numpy's) or with numpy.
+        "compiled_draws": kernel.compiled_draws_match_numpy(),
     }
     results["single"] = compare_engines(lambda engine, d: time_single(config, args.layout, engine, d),
                                         args.repeats, args.duration, args.warmup)
@@ -218,8 +218,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{line}  {unit}")
     if args.threads > 1:
         print(f"  (threads: numba's {results['threading_layer']} layer; the single env runs on one thread)")
-    print("  (fading dB: " + ("numpy's log10 loop inside the compiled draws)" if results["db_in_draws"]
-                              else "np.log10 in Python: numpy's log10 loop was not found)"))
+    print("  (fading draws: " + ("compiled, numba's normals being numpy's here)" if results["compiled_draws"]
+                                 else "numpy in Python: numba's normals differ from numpy's here)"))
     if "first_step_s" in results:
         print(f"  first step of a fresh process (import, reset, step; cached kernels): {results['first_step_s']:.2f} s")
     print("  (aims at N = 5: single >= 25,000 steps/s; batched B = 1024 >= 3,000,000 env-steps/s and >= 4x)")

@@ -28,7 +28,7 @@ def test_env_speed_benchmark_runs(capsys):
                         "--no-first-step", "--threads", "1", "--json"]) == 0
     results = json.loads(capsys.readouterr().out)
     assert (results["num_users"], results["num_channels"]) == (5, 3) and "first_step_s" not in results
-    assert results["db_in_draws"] is bool(kernel.NUMPY_LOG10_LOOP[0])
+    assert results["compiled_draws"] is kernel.compiled_draws_match_numpy() is True
     assert set(results["batched"]) == {"1", "8"}
     for row in [results["single"], *results["batched"].values()]:
         for engine in ("kernel", "reference"):
@@ -38,7 +38,7 @@ def test_env_speed_benchmark_runs(capsys):
                         "--num-users", "3", "--num-channels", "2", "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert "single ParallelEnv" in out and "N = 3, M = 2" in out and "first step of a fresh process" in out
-    assert "fading dB: " in out
+    assert "fading draws: compiled" in out
     with pytest.raises(SystemExit):
         module.main(["--threads", "0"])
     threaded = subprocess.run(

@@ -115,7 +115,7 @@ def test_fading_blocks_are_the_references_draw(k_factor):
     """kernel.draw_power_gain_blocks takes from each copy's generator exactly what
     physics.rician_power_gain takes and gives the same |g|^2 bit for bit: 0.73M normals per K, so that
     the ziggurat's rare branches (the wedge and the tail, which call exp and log) are met too. Three of
-    four copies are drawn (a pair and one alone); the fourth's block and generator are left as they were."""
+    four copies are drawn; the fourth's block and generator are left as they were."""
     from uav_marl import kernel, physics
 
     los, scatter = physics.rician_amplitudes(k_factor)
@@ -123,28 +123,30 @@ def test_fading_blocks_are_the_references_draw(k_factor):
     for seed, shape in enumerate([(128, 5, 3), (16, 64, 16), (1, 1, 1), (128, 1, 16)]):
         drawn = [np.random.default_rng([seed, copy]) for copy in range(4)]
         expected = [np.random.default_rng([seed, copy]) for copy in range(4)]
-        addresses = np.array([kernel.pcg64_state_address(rng) for rng in drawn], np.uint64)
-        fading, fading_db = np.full((4, *shape), -1.0), np.full((4, *shape), 7.0)
+        rngs = kernel.generator_list(drawn)
+        fading = np.full((4, *shape), -1.0)
         for _ in range(6):
-            kernel.draw_power_gain_blocks(addresses, drawn_copies, 0, 3, los, scatter, fading, fading_db,
-                                          *kernel.NUMPY_LOG10_LOOP)
+            kernel.draw_power_gain_blocks(rngs, drawn_copies, 0, 3, los, scatter, fading)
             for copy in drawn_copies:
                 np.testing.assert_array_equal(fading[copy], physics.rician_power_gain(expected[copy], shape, k_factor))
-                with np.errstate(divide="ignore"):
-                    np.testing.assert_array_equal(fading_db[copy], 10.0 * np.log10(fading[copy]))
-        assert np.all(fading[1] == -1.0) and np.all(fading_db[1] == 7.0)
+        assert np.all(fading[1] == -1.0)
         assert [rng.bit_generator.state for rng in drawn] == [rng.bit_generator.state for rng in expected]
 
 
-def test_fading_draws_refuse_other_bit_generators():
-    """The compiled draws run numpy's PCG64 on the generator's state, so no other bit generator is
-    taken (their states would be read as PCG64's)."""
-    from uav_marl import kernel
+def test_the_draw_check_holds_here_and_can_fail(monkeypatch):
+    """The compiled draws are in use on this numpy and numba (else the tests above would test the
+    fallback only), and the check fails when the reference gives other numbers or takes other draws."""
+    from uav_marl import kernel, physics
 
-    for bit_generator in (np.random.MT19937(0), np.random.PCG64DXSM(0), np.random.Philox(0)):
-        name = type(bit_generator).__name__
-        with pytest.raises(TypeError, match=f"expected a Generator on numpy's PCG64.*got {name}"):
-            kernel.pcg64_state_address(np.random.Generator(bit_generator))
+    assert kernel.compiled_draws_match_numpy()
+    assert UAVSemComVector(2, "hybrid")._compiled_draws
+    reference = physics.rician_power_gain
+    monkeypatch.setattr(physics, "rician_power_gain", lambda rng, *shape_k: np.nextafter(reference(rng, *shape_k), 2))
+    assert not kernel.draws_match_reference(kernel.DRAW_PROBES[:1])
+    monkeypatch.setattr(physics, "rician_power_gain", lambda rng, *shape_k: reference(rng, *shape_k) + 0 * rng.random())
+    assert not kernel.draws_match_reference(kernel.DRAW_PROBES[:1])
+    monkeypatch.setattr(physics, "rician_power_gain", reference)
+    assert kernel.draws_match_reference(kernel.DRAW_PROBES[:1])
 
 
 @pytest.mark.parametrize("duplicate", ["deepcopy", "pickle"])
@@ -268,39 +270,72 @@ def test_kernels_run_from_a_read_only_install(tmp_path):
     assert cache_type == "FunctionCache" and int(hits) > 0
 
 
-def test_without_numpys_log10_loop_the_db_is_taken_in_python(monkeypatch):
-    """Where kernel._numpy_log10_loop finds no usable loop (NUMPY_LOG10_LOOP = (0, 0)) the draws leave
-    the dB to np.log10 in Python: the same observations and dB blocks, over refills (16 slots a block)."""
+def parallel_env_run(cfg: EnvConfig, steps: int) -> list:
+    """Observations and rewards of ``steps`` steps of a seeded 'triple' ParallelEnv (reset at episode ends)."""
+    import uav_marl
+
+    env = uav_marl.parallel_env("triple", config=cfg)
+    env.reset(seed=4)
+    for i, agent in enumerate(env.possible_agents):
+        env.action_space(agent).seed(i)
+    run = []
+    for _ in range(steps):
+        observations, rewards, *_ = env.step({agent: env.action_space(agent).sample() for agent in env.agents})
+        run.append((observations, rewards))
+        if not env.agents:
+            env.reset()
+    return run
+
+
+def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch):
+    """With the draw check failing (kernel.compiled_draws_match_numpy False), the kernel engine draws
+    the fading with numpy in Python: the same observations, rewards, infos, fading blocks and
+    generator states as the compiled draws, over refills (16 slots a block) and autoresets, for the
+    batched simulator and the ParallelEnv."""
     from uav_marl import kernel
 
-    cfg = EnvConfig(num_users=64, num_channels=16)
-    inline, in_python = UAVSemComVector(3, "hybrid", cfg), UAVSemComVector(3, "hybrid", cfg)
+    cfg = EnvConfig(num_users=64, num_channels=16, max_time_s=3.0)
+    compiled = UAVSemComVector(3, "hybrid", cfg)
     rng = np.random.default_rng(2)
-    slots = [random_actions(inline, rng) for _ in range(40)]
-    expected = [inline.reset(seed=9)] + [inline.step(actions) for actions in slots]
-    monkeypatch.setattr(kernel, "NUMPY_LOG10_LOOP", (0, 0))
-    got = [in_python.reset(seed=9)] + [in_python.step(actions) for actions in slots]
-    for slot, (want, have) in enumerate(zip(expected, got, strict=True)):
-        for agent in want[0]:
-            np.testing.assert_array_equal(have[0][agent], want[0][agent], err_msg=f"slot {slot} {agent}")
-    np.testing.assert_array_equal(in_python._fading_db, inline._fading_db)
+    slots = [random_actions(compiled, rng) for _ in range(40)]
+    expected_reset, expected = compiled.reset(seed=9), [compiled.step(actions) for actions in slots]
+    expected_single = parallel_env_run(cfg, 40)
+    monkeypatch.setattr(kernel, "compiled_draws_match_numpy", lambda: False)
+    in_python = UAVSemComVector(3, "hybrid", cfg)
+    assert not in_python._compiled_draws
+    reset = in_python.reset(seed=9)
+    for agent, value in expected_reset[0].items():
+        np.testing.assert_array_equal(reset[0][agent], value)
+    for slot, (actions, want) in enumerate(zip(slots, expected, strict=True)):
+        have = in_python.step(actions)
+        assert_same_slot(want, have, f"slot {slot}")
+        for agent, value in want[0].items():
+            np.testing.assert_array_equal(have[0][agent], value, err_msg=f"slot {slot} {agent}")
+    state, expected_state = in_python.get_state(), compiled.get_state()
+    np.testing.assert_array_equal(state["_fading"], expected_state["_fading"])
+    assert state["rng_states"] == expected_state["rng_states"]
+    np.testing.assert_array_equal(in_python._fading_db, compiled._fading_db)
+    for (observations, rewards), (want_observations, want_rewards) in zip(parallel_env_run(cfg, 40), expected_single,
+                                                                          strict=True):
+        assert rewards == want_rewards
+        for agent, value in want_observations.items():
+            np.testing.assert_array_equal(observations[agent], value)
 
 
-def test_a_refused_generator_leaves_the_old_generators_and_addresses(monkeypatch):
-    """_set_rngs takes the new generators' addresses before it replaces anything: when one is refused,
-    the simulator keeps the generators its addresses point to (the draws would otherwise follow
-    addresses of freed generators)."""
+def test_uav_marl_train_gives_the_same_run_with_the_draws_in_python(tmp_path, monkeypatch):
+    """`uav-marl train` with the draw check failing: the same metrics and episodes as with the compiled draws."""
+    from trainers.cli import main as cli_main
     from uav_marl import kernel
 
-    sim = UAVSemComVector(2, "hybrid", EnvConfig())
-    sim.reset(seed=0)
-    rngs, addresses = sim._rngs, sim._rng_addresses.copy()
-
-    def refuse(rng):
-        raise RuntimeError("refused")
-
-    monkeypatch.setattr(kernel, "pcg64_state_address", refuse)
-    with pytest.raises(RuntimeError, match="refused"):
-        sim.reset(seed=1)
-    assert sim._rngs is rngs
-    np.testing.assert_array_equal(sim._rng_addresses, addresses)
+    tiny = ["--steps", "48", "--set", "train.num_envs=3", "--set", "train.rollout_steps=16", "--set",
+            "train.hidden_sizes=[8]", "--set", "max_time_s=2", "--quiet"]
+    assert cli_main(["train", "--out", str(tmp_path / "compiled"), *tiny]) == 0
+    monkeypatch.setattr(kernel, "compiled_draws_match_numpy", lambda: False)
+    assert cli_main(["train", "--out", str(tmp_path / "numpy"), *tiny]) == 0
+    for name in ("episodes.csv", "metrics.csv"):
+        header, *rows = (tmp_path / "compiled" / name).read_text().splitlines()
+        got_header, *got_rows = (tmp_path / "numpy" / name).read_text().splitlines()
+        assert got_header == header and len(rows) > 0
+        keep = [i for i, column in enumerate(header.split(",")) if column not in ("wall_time_s", "steps_per_s")]
+        assert [[row.split(",")[i] for i in keep] for row in got_rows] == [[row.split(",")[i] for i in keep]
+                                                                          for row in rows], name

@@ -9,10 +9,11 @@ observations. ``uav_marl.physics`` stays the readable reference of every equatio
 ``tests/test_kernel.py`` checks that both give the same numbers.
 
 Randomness: each copy's Rician fading is drawn in blocks (``UAVSemComVector._refill_fading``) from
-the copy's own numpy generator by :func:`draw_power_gain_blocks`, which runs numpy's PCG64 and its
-standard-normal ziggurat compiled here on the generator's own state: the same normals, in the same
-order, as ``physics.rician_power_gain`` takes, hence the same numbers and generator states; the step
-kernels only read the block.
+the copy's own numpy generator by :func:`draw_power_gain_blocks`, which calls numba's
+``Generator.standard_normal`` (numpy's ziggurat on the same bit generator) in the order in which
+``physics.rician_power_gain`` takes the normals: the same numbers and generator states. That
+numba's normals are numpy's is checked once per process (:func:`compiled_draws_match_numpy`); where
+they are not, the simulator draws with numpy instead. The step kernels only read the block.
 
 Kernels are compiled on first use and cached on disk: in ``NUMBA_CACHE_DIR`` when it is set, else
 next to this file, else (read-only install) in numba's per-user cache directory; where no location
@@ -21,15 +22,15 @@ is writable they are compiled again in every process.
 
 from __future__ import annotations
 
-import ctypes
+import functools
 import math
 
 import numba
+import numba.typed
 import numpy as np
 from llvmlite import ir
-from numba.core import cgutils, types
+from numba.core import types
 from numba.extending import intrinsic
-from numba.np.random import _constants as ziggurat  # numpy's ziggurat tables (private; numba pinned to 0.68)
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
@@ -112,302 +113,84 @@ def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cn
     return params
 
 
-def pcg64_state_address(rng: np.random.Generator) -> int:
-    """The address of ``rng``'s PCG64 state (the 128-bit state and increment, in numpy's memory),
-    which the fading draws read and advance in place. The generator must outlive every use.
-
-    TypeError for a generator on another bit generator; RuntimeError where numpy's PCG64 keeps its
-    state in a layout this module does not know (``engine="reference"`` works there).
-    """
-    if type(rng.bit_generator) is not np.random.PCG64:
-        raise TypeError(f"fading draws: expected a Generator on numpy's PCG64 (np.random.default_rng), got "
-                        f"{type(rng.bit_generator).__name__}")
-    pointer = _pcg64_state_pointer(rng.bit_generator)
-    if _PCG64_LOW_WORD is None or pointer is None:
-        raise RuntimeError("fading draws: numpy's PCG64 state is in a layout the kernel engine does not know; "
-                           "use engine='reference'")
-    return pointer
-
-
-def _pcg64_state_pointer(bit_generator: np.random.PCG64) -> int | None:
-    """The address of the 128-bit state and increment of ``bit_generator``: the first field of the
-    struct at ``bit_generator.ctypes.state_address`` (numpy's pcg64_state). numpy keeps both inside
-    the generator object; None where either address lies outside it, so that nothing else is read."""
-    start, end = id(bit_generator), id(bit_generator) + type(bit_generator).__basicsize__
-    state_address = bit_generator.ctypes.state_address
-    if not start <= state_address <= end - ctypes.sizeof(ctypes.c_void_p):
-        return None
-    pointer = ctypes.c_void_p.from_address(state_address).value
-    return pointer if pointer is not None and start <= pointer <= end - 4 * ctypes.sizeof(ctypes.c_uint64) else None
-
-
-def _pcg64_low_word() -> int | None:
-    """Which 64-bit word of each 128-bit number in numpy's PCG64 state is the low one: 0 where numpy
-    uses the compiler's 128-bit integer (GCC, Clang: low word first), 1 where it uses its own
-    {high, low} struct (MSVC); None where the memory matches neither."""
-    probe = np.random.PCG64(2023)
-    pointer = _pcg64_state_pointer(probe)
-    if pointer is None:
-        return None
-    words = list((ctypes.c_uint64 * 4).from_address(pointer))
-    numbers = probe.state["state"]
-    halves = [(value & (2**64 - 1), value >> 64) for value in (numbers["state"], numbers["inc"])]
-    for low_word in (0, 1):
-        if all(words[2 * k + low_word] == low and words[2 * k + 1 - low_word] == high
-               for k, (low, high) in enumerate(halves)):
-            return low_word
-    return None
-
-
-_PCG64_LOW_WORD = _pcg64_low_word()
-_PCG64_HIGH_WORD = None if _PCG64_LOW_WORD is None else 1 - _PCG64_LOW_WORD
-# PCG64's 128-bit LCG multiplier (numpy's pcg64.h, the PCG family's default).
-PCG64_MULTIPLIER = (2549297995355413924 << 64) + 4865540595714422341
-
-
-class _UfuncHead(ctypes.Structure):
-    """The first fields of numpy's PyUFuncObject after the object header (numpy/ufuncobject.h,
-    unchanged since numpy 1.x)."""
-    _fields_ = [("nin", ctypes.c_int), ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
-                ("functions", ctypes.c_void_p), ("data", ctypes.c_void_p), ("ntypes", ctypes.c_int),
-                ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p), ("types", ctypes.c_void_p)]
-
-
-_UFUNC_LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_ssize_t),
-                               ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
-
-
-def _numpy_log10_loop() -> tuple[int, int]:
-    """The address of numpy's own float64 inner loop of ``np.log10`` and of its data, so that the
-    compiled draws can take each block's dB with numpy's log10 (SIMD, and the numbers np.log10
-    gives: numba's log10 differs in the last bit for about 1 value in 5, and is slower).
-
-    numpy has no API for its loops, so they are read from the ufunc's C struct. Before use, the
-    struct's fields are checked against what ``np.log10`` says of itself (nin, nout, nargs, name, the
-    type signatures), and the loop against ``np.log10`` on probe values; (0, 0) where a check fails,
-    and the dB is then taken by ``np.log10`` in Python (``UAVSemComVector._update_fading_db``).
-    Read once, at import: a library that replaces numpy's loops later (mkl_umath) is not followed.
-    """
-    ufunc = np.log10
-    if not isinstance(ufunc, np.ufunc) or "d->d" not in ufunc.types:
-        return 0, 0
-    # The header is object.__basicsize__ long (16 bytes, 32 on free-threaded builds); the integer
-    # fields are compared before any pointer among them is followed.
-    head = _UfuncHead.from_address(id(ufunc) + object.__basicsize__)
-    if ((head.nin, head.nout, head.nargs, head.ntypes) != (ufunc.nin, ufunc.nout, ufunc.nargs, ufunc.ntypes)
-            or not head.name or not head.functions or not head.types or head.name != b"log10"):
-        return 0, 0
-    codes = bytes((ctypes.c_char * (2 * head.ntypes)).from_address(head.types))
-    expected_codes = bytes(np.dtype(char).num for signature in ufunc.types for char in signature.split("->"))
-    if codes != expected_codes:
-        return 0, 0
-    index = ufunc.types.index("d->d")
-    loop = ctypes.c_void_p.from_address(head.functions + ctypes.sizeof(ctypes.c_void_p) * index).value
-    data = ctypes.c_void_p.from_address(head.data + ctypes.sizeof(ctypes.c_void_p) * index).value if head.data else None
-    probe = np.concatenate([[0.0, 5e-324, 1e-310, 1.0, 10.0, 1e300, np.inf],
-                            np.random.default_rng(0).lognormal(0.0, 3.0, 4096)])
-    result = np.empty_like(probe)
-    _UFUNC_LOOP(loop)((ctypes.c_void_p * 2)(probe.ctypes.data, result.ctypes.data), (ctypes.c_ssize_t * 1)(probe.size),
-                      (ctypes.c_ssize_t * 2)(probe.itemsize, result.itemsize), data)
-    with np.errstate(divide="ignore"):
-        if not np.array_equal(result, np.log10(probe)):
-            return 0, 0
-    return loop, data or 0
-
-
-# (loop, data) addresses, passed to the draws at each call (never compiled in: they change per process).
-NUMPY_LOG10_LOOP = _numpy_log10_loop()
-
-
-@intrinsic
-def _call_unary_loop(typingctx, loop, data, source, target, count):
-    """Call the numpy ufunc inner loop at ``loop`` (``void loop(char **args, npy_intp const *dimensions,
-    npy_intp const *steps, void *data)``) on ``count`` contiguous float64 at ``source``, into ``target``."""
-    def codegen(context, builder, signature, args):
-        loop_address, data_address, source_address, target_address, count_value = args
-        byte_pointer, int64 = ir.IntType(8).as_pointer(), ir.IntType(64)
-        operands = cgutils.alloca_once(builder, byte_pointer, size=2)
-        builder.store(builder.inttoptr(source_address, byte_pointer), operands)
-        builder.store(builder.inttoptr(target_address, byte_pointer), builder.gep(operands, [int64(1)]))
-        dimensions = cgutils.alloca_once_value(builder, count_value)
-        steps = cgutils.alloca_once(builder, int64, size=2)
-        builder.store(int64(8), steps)
-        builder.store(int64(8), builder.gep(steps, [int64(1)]))
-        loop_type = ir.FunctionType(ir.VoidType(), [byte_pointer.as_pointer(), int64.as_pointer(), int64.as_pointer(),
-                                                    byte_pointer])
-        builder.call(builder.inttoptr(loop_address, loop_type.as_pointer()),
-                     [operands, dimensions, steps, builder.inttoptr(data_address, byte_pointer)])
-        return context.get_dummy_value()
-    return types.void(types.uint64, types.uint64, types.uint64, types.uint64, types.int64), codegen
-
-
 @_compiled_inline
-def _decibels(log10_loop, log10_data, values, decibels):
-    """decibels = 10 log10(values), with numpy's log10 loop (contiguous float64 arrays of one size)."""
-    _call_unary_loop(log10_loop, log10_data, values.ctypes.data, decibels.ctypes.data, values.size)
-    for j in range(decibels.size):
-        decibels[j] = decibels[j] * 10.0
-
-
-@intrinsic
-def _load_word(typingctx, address, index):
-    """The uint64 at ``address`` + 8 ``index`` bytes."""
-    def codegen(context, builder, signature, args):
-        word_pointer = builder.inttoptr(args[0], ir.IntType(64).as_pointer())
-        return builder.load(builder.gep(word_pointer, [args[1]]))
-    return types.uint64(types.uint64, types.int64), codegen
-
-
-@intrinsic
-def _store_word(typingctx, address, index, value):
-    """Write the uint64 ``value`` at ``address`` + 8 ``index`` bytes."""
-    def codegen(context, builder, signature, args):
-        word_pointer = builder.inttoptr(args[0], ir.IntType(64).as_pointer())
-        builder.store(args[2], builder.gep(word_pointer, [args[1]]))
-        return context.get_dummy_value()
-    return types.void(types.uint64, types.int64, types.uint64), codegen
-
-
-@intrinsic
-def _pcg64_next(typingctx, low, high, increment_low, increment_high):
-    """One output of numpy's PCG64 from a state held in registers: state <- state * multiplier + inc
-    (mod 2^128), output XSL-RR of the new state (the high and low halves xor-ed, rotated right by the
-    top 6 bits). Returns (new low, new high, output)."""
-    def codegen(context, builder, signature, args):
-        int128, int64 = ir.IntType(128), ir.IntType(64)
-
-        def join(low_half, high_half):
-            return builder.or_(builder.zext(low_half, int128), builder.shl(builder.zext(high_half, int128), int128(64)))
-
-        state = builder.add(builder.mul(join(args[0], args[1]), int128(PCG64_MULTIPLIER)), join(args[2], args[3]))
-        new_low = builder.trunc(state, int64)
-        new_high = builder.trunc(builder.lshr(state, int128(64)), int64)
-        rotation = builder.trunc(builder.lshr(state, int128(122)), int64)
-        mixed = builder.xor(new_high, new_low)
-        rotated = builder.or_(builder.lshr(mixed, rotation), builder.shl(mixed, builder.and_(builder.neg(rotation),
-                                                                                              int64(63))))
-        return context.make_tuple(builder, signature.return_type, [new_low, new_high, rotated])
-    return types.UniTuple(types.uint64, 3)(types.uint64, types.uint64, types.uint64, types.uint64), codegen
-
-
-@_compiled_inline
-def _load_pcg64_state(address):
-    """The PCG64 state at ``address`` (``pcg64_state_address``) as (low, high, increment low,
-    increment high) 64-bit words, whichever order numpy keeps them in."""
-    return (_load_word(address, _PCG64_LOW_WORD), _load_word(address, _PCG64_HIGH_WORD),
-            _load_word(address, 2 + _PCG64_LOW_WORD), _load_word(address, 2 + _PCG64_HIGH_WORD))
-
-
-@_compiled_inline
-def _store_pcg64_state(address, low, high):
-    """Write the advanced state (its low and high words) back to the PCG64 at ``address``; the
-    increment does not change."""
-    _store_word(address, _PCG64_LOW_WORD, low)
-    _store_word(address, _PCG64_HIGH_WORD, high)
-
-
-@_compiled_inline
-def _pcg64_next_double(low, high, increment_low, increment_high):
-    """numpy's PCG64 double in [0, 1): the top 53 bits of an output. Returns (new low, new high, u)."""
-    low, high, bits = _pcg64_next(low, high, increment_low, increment_high)
-    return low, high, (bits >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-
-
-@_compiled_inline
-def _standard_normal(low, high, increment_low, increment_high):
-    """numpy's Generator.standard_normal on PCG64 (its ziggurat, with numpy's tables as numba keeps
-    them, and the same wedge and tail tests): the same value and the same outputs taken. The state
-    stays in registers, where numba's Generator calls numpy's bit generator through a pointer and
-    keeps the state in memory. Returns (new low, new high, x)."""
-    while True:
-        low, high, bits = _pcg64_next(low, high, increment_low, increment_high)
-        layer = bits & 0xff
-        bits >>= 8
-        magnitude = (bits >> 1) & 0x000fffffffffffff
-        x = magnitude * ziggurat.wi_double[layer]
-        if bits & 0x1:
-            x = -x
-        if magnitude < ziggurat.ki_double[layer]:
-            return low, high, x
-        if layer == 0:  # the tail beyond r, by Marsaglia's exponential rejection
-            while True:
-                low, high, u = _pcg64_next_double(low, high, increment_low, increment_high)
-                xx = -ziggurat.ziggurat_nor_inv_r * np.log1p(-u)
-                low, high, u = _pcg64_next_double(low, high, increment_low, increment_high)
-                yy = -np.log1p(-u)
-                if yy + yy > xx * xx:
-                    tail = ziggurat.ziggurat_nor_r + xx
-                    return low, high, (-tail if (magnitude >> 8) & 0x1 else tail)
-        else:  # the wedge of the layer, against the density
-            low, high, u = _pcg64_next_double(low, high, increment_low, increment_high)
-            if ((ziggurat.fi_double[layer - 1] - ziggurat.fi_double[layer]) * u + ziggurat.fi_double[layer]
-                    < np.exp(-0.5 * x * x)):
-                return low, high, x
-
-
-@_compiled_inline
-def _draw_block_pair(address_a, values_a, address_b, values_b, paired, los_amplitude, scatter_scale):
-    """|g|^2 of eq. (5) into ``values_a`` from the generator at ``address_a`` and, when ``paired``, into
-    ``values_b`` from the one at ``address_b``, side by side: one generator's steps wait on each other
-    (a 128-bit multiply each), two interleave. Per generator, 2 normals a value, all the x's of the
-    block before all its y's, as physics.rician_power_gain takes them."""
-    low_a, high_a, inc_low_a, inc_high_a = _load_pcg64_state(address_a)
-    low_b, high_b, inc_low_b, inc_high_b = _load_pcg64_state(address_b)
-    for j in range(values_a.size):
-        low_a, high_a, normal = _standard_normal(low_a, high_a, inc_low_a, inc_high_a)
-        x = normal * scatter_scale + los_amplitude
-        values_a[j] = x * x
-        if paired:
-            low_b, high_b, normal = _standard_normal(low_b, high_b, inc_low_b, inc_high_b)
-            x = normal * scatter_scale + los_amplitude
-            values_b[j] = x * x
-    for j in range(values_a.size):
-        low_a, high_a, normal = _standard_normal(low_a, high_a, inc_low_a, inc_high_a)
-        y = normal * scatter_scale
-        values_a[j] = values_a[j] + y * y
-        if paired:
-            low_b, high_b, normal = _standard_normal(low_b, high_b, inc_low_b, inc_high_b)
-            y = normal * scatter_scale
-            values_b[j] = values_b[j] + y * y
-    _store_pcg64_state(address_a, low_a, high_a)
-    if paired:
-        _store_pcg64_state(address_b, low_b, high_b)
+def _fill_power_gain(rng, los_amplitude, scatter_scale, values):
+    """|g|^2 of eq. (5) into the flat array ``values`` from the numpy Generator ``rng``: 2 normals a
+    value, all the x's before all the y's, the order in which physics.rician_power_gain takes them."""
+    for j in range(values.size):
+        x = rng.standard_normal() * scatter_scale + los_amplitude
+        values[j] = x * x
+    for j in range(values.size):
+        y = rng.standard_normal() * scatter_scale
+        values[j] = values[j] + y * y
 
 
 @_compiled
-def draw_power_gain_blocks(state_addresses, copies, first, end, los_amplitude, scatter_scale, fading, fading_db,
-                           log10_loop, log10_data):
-    """A new fading block for copies ``copies[first:end]``: ``fading[c]`` filled with |g|^2 of eq. (5)
-    drawn from copy c's generator, the numbers and the generator state after of
-    ``physics.rician_power_gain(rng, fading[c].shape, K)``, in about 3 ns per normal (numpy's
-    ``standard_normal`` takes 11-13 ns). Two copies are drawn side by side; their dB follows while
-    the blocks are in the cache.
+def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
+    """Fill ``block`` (a C-contiguous float64 array of any shape) with |g|^2 drawn from the numpy
+    Generator ``rng``: the numbers, and the generator state after, of
+    ``physics.rician_power_gain(rng, block.shape, K)`` wherever ``compiled_draws_match_numpy()``.
 
-    state_addresses: (B,) uint64 ``pcg64_state_address`` of each copy's generator (advanced).
-    copies: (K,) distinct int copy indices. los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
-    fading, fading_db: (B, S, N, M) C-contiguous blocks and their 10 log10 (rows of ``copies[first:end]``
-    written; fading_db only where log10_loop is not 0). log10_loop, log10_data: ``NUMPY_LOG10_LOOP``.
+    los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
     """
-    for j in range(first, end, 2):
-        paired = j + 1 < end
-        copy, partner = copies[j], copies[j + 1] if paired else copies[j]
-        _draw_block_pair(state_addresses[copy], fading[copy].reshape(-1), state_addresses[partner],
-                         fading[partner].reshape(-1), paired, los_amplitude, scatter_scale)
-        if log10_loop:
-            _decibels(log10_loop, log10_data, fading[copy].reshape(-1), fading_db[copy].reshape(-1))
-            if paired:
-                _decibels(log10_loop, log10_data, fading[partner].reshape(-1), fading_db[partner].reshape(-1))
+    _fill_power_gain(rng, los_amplitude, scatter_scale, block.reshape(-1))
+
+
+@_compiled
+def draw_power_gain_blocks(rngs, copies, first, end, los_amplitude, scatter_scale, fading):
+    """draw_power_gain_block for copies ``copies[first:end]``: ``fading[c]`` from ``rngs[c]`` (a
+    ``generator_list``), in one call (passing a Generator to a compiled function costs more than
+    drawing a block).
+
+    copies: (K,) distinct int copy indices. fading: (B, S, N, M) C-contiguous blocks (rows of
+    ``copies[first:end]`` written).
+    """
+    for j in range(first, end):
+        copy = copies[j]
+        _fill_power_gain(rngs[copy], los_amplitude, scatter_scale, fading[copy].reshape(-1))
 
 
 @_compiled_parallel
-def draw_power_gain_blocks_threaded(num_ranges, state_addresses, copies, los_amplitude, scatter_scale, fading,
-                                    fading_db, log10_loop, log10_data):
+def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, scatter_scale, fading):
     """draw_power_gain_blocks for all of ``copies``, split into ``num_ranges`` ranges drawn side by
     side on numba's threads; each copy from its own generator, so the numbers are those of one thread."""
     count = copies.shape[0]
     for part in numba.prange(num_ranges):
-        draw_power_gain_blocks(state_addresses, copies, part * count // num_ranges, (part + 1) * count // num_ranges,
-                               los_amplitude, scatter_scale, fading, fading_db, log10_loop, log10_data)
+        draw_power_gain_blocks(rngs, copies, part * count // num_ranges, (part + 1) * count // num_ranges,
+                               los_amplitude, scatter_scale, fading)
+
+
+def generator_list(rngs: list[np.random.Generator]) -> numba.typed.List:
+    """The generators as the numba list that draw_power_gain_blocks takes (it refers to the same
+    generators: drawing advances them)."""
+    return numba.typed.List(rngs)
+
+
+# Probe draws of compiled_draws_match_numpy: (seed, block shape, K), 0.1M normals in all, so that
+# the ziggurat's wedge and tail branches are met as well as its common path.
+DRAW_PROBES = ((0, (128, 5, 3), 10.0), (1, (64, 16, 16), 0.0), (2, (1, 1, 1), 1e4), (3, (512, 8, 8), 3.0))
+
+
+@functools.cache
+def compiled_draws_match_numpy() -> bool:
+    """Whether numba's ``Generator.standard_normal`` gives numpy's numbers here, checked once per
+    process on probe draws: the compiled fading draws rest on it (numba follows numpy's ziggurat on
+    the same bit generator, which numpy may change in a feature release). Where it does not, the
+    simulator draws the fading with numpy in Python (``physics.rician_power_gain``), the same numbers."""
+    return draws_match_reference(DRAW_PROBES)
+
+
+def draws_match_reference(probes: tuple[tuple[int, tuple[int, ...], float], ...]) -> bool:
+    """Whether draw_power_gain_block gives physics.rician_power_gain's blocks and leaves the generator
+    in the same state, for each (seed, shape, K) of ``probes``."""
+    for seed, shape, k_factor in probes:
+        compiled, reference = np.random.default_rng(seed), np.random.default_rng(seed)
+        block = np.empty(shape)
+        draw_power_gain_block(compiled, *physics.rician_amplitudes(k_factor), block)
+        if (not np.array_equal(block, physics.rician_power_gain(reference, shape, k_factor))
+                or compiled.bit_generator.state != reference.bit_generator.state):
+            return False
+    return True
 
 
 @intrinsic

@@ -196,7 +196,9 @@ class UAVSemComVector:
         self.step_count = np.zeros(b, dtype=np.int64)
         self.cnr = np.zeros((b, n, self._m))
         self._rngs: list[np.random.Generator] = []
-        self._rng_addresses = np.zeros(0, np.uint64)  # kernel.pcg64_state_address of each of self._rngs
+        self._generator_list: Any = None  # kernel.generator_list(self._rngs), built by the first batched draw
+        # The kernel engine draws the fading in numba where numba's normals are numpy's (else with numpy).
+        self._compiled_draws = engine == "kernel" and kernel.compiled_draws_match_numpy()
         self._fading_slots = fading_block_slots(n, self._m)
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
@@ -277,19 +279,13 @@ class UAVSemComVector:
         self._fading_pos[:] = self._fading_slots
 
     def _set_rngs(self, rngs: list[np.random.Generator]) -> None:
-        # The addresses first: if one is refused, neither list changes (the draws would otherwise
-        # follow the addresses of generators no longer held).
-        addresses = [kernel.pcg64_state_address(rng) for rng in rngs] if self.engine == "kernel" else []
-        self._rngs, self._rng_addresses = rngs, np.array(addresses, np.uint64)
+        self._rngs = rngs
+        self._generator_list = None
 
     def __getstate__(self) -> dict[str, Any]:
-        """Pickle and deepcopy without the generators' addresses, which are this process's and these
-        generators' (the copy takes those of its own generators)."""
-        return {**self.__dict__, "_rng_addresses": None}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._set_rngs(self._rngs)
+        """Pickle and deepcopy without the numba list of the generators (it cannot be pickled; the
+        copy builds one of its own generators when it draws)."""
+        return {**self.__dict__, "_generator_list": None}
 
     def _reset_copies(self, idx: np.ndarray) -> None:
         cfg = self.config
@@ -325,32 +321,39 @@ class UAVSemComVector:
         return self._observation_dict(obs_channel, obs_continuous)
 
     def _refill_fading(self, idx: np.ndarray) -> None:
-        """Draw a new fading block for the copies of ``idx`` that have used up theirs."""
+        """Draw a new fading block, and its dB, for the copies of ``idx`` that have used up theirs."""
         slots = self._fading_slots
         positions = self._fading_pos if idx is self._all else self._fading_pos[idx]
         if positions.max() >= slots:
             spent = idx[positions >= slots]
-            if self.engine == "reference":
-                for i in spent:
-                    self._fading[i] = physics.rician_power_gain(self._rngs[i], (slots, self._n, self._m),
-                                                                self.config.rician_k)
-            elif self.num_threads > 1 and len(spent) > 1:
-                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._rng_addresses, spent,
-                                                       self._los_amplitude, self._scatter_scale, self._fading,
-                                                       self._fading_db, *kernel.NUMPY_LOG10_LOOP)
-            else:
-                kernel.draw_power_gain_blocks(self._rng_addresses, spent, 0, len(spent), self._los_amplitude,
-                                              self._scatter_scale, self._fading, self._fading_db,
-                                              *kernel.NUMPY_LOG10_LOOP)
+            self._draw_fading_blocks(spent)
             self._fading_pos[spent] = 0
-            if self.engine == "reference" or not kernel.NUMPY_LOG10_LOOP[0]:
-                self._update_fading_db(spent)
+            self._update_fading_db(spent)
+
+    def _draw_fading_blocks(self, spent: np.ndarray) -> None:
+        """New fading blocks for copies ``spent``, each from its own generator: the numbers of
+        physics.rician_power_gain, drawn by it or by the kernel's compiled draws."""
+        los_amplitude, scatter_scale = self._los_amplitude, self._scatter_scale
+        if not self._compiled_draws:
+            for i in spent:
+                self._fading[i] = physics.rician_power_gain(self._rngs[i], self._fading[i].shape, self.config.rician_k)
+        elif len(spent) == 1:  # the ParallelEnv's refill: no numba list needed
+            kernel.draw_power_gain_block(self._rngs[spent[0]], los_amplitude, scatter_scale, self._fading[spent[0]])
+        else:
+            if self._generator_list is None:
+                self._generator_list = kernel.generator_list(self._rngs)
+            if self.num_threads > 1:
+                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._generator_list, spent, los_amplitude,
+                                                       scatter_scale, self._fading)
+            else:
+                kernel.draw_power_gain_blocks(self._generator_list, spent, 0, len(spent), los_amplitude,
+                                              scatter_scale, self._fading)
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
-        # The reference engine's dB, set_state's, and the kernel engine's where its draws cannot take
-        # it with numpy's log10 loop (kernel.NUMPY_LOG10_LOOP = (0, 0)); numba's log10 differs from
-        # numpy's in the last bit for about 1 value in 5. Block by block, in place: gathering all the
-        # blocks at once (15 MiB at B = 1024) spills the caches and took 2.7 times as long.
+        """10 log10 of the fading blocks of copies ``idx``, for the kernel's observations: numpy's
+        log10, whose numbers the reference's observations use (numba's log10 differs in the last bit
+        for about 1 value in 5). Block by block, in place: gathering all the blocks at once (15 MiB
+        at B = 1024) spills the caches."""
         with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
             for i in idx:
                 block_db = self._fading_db[i]
