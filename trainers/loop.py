@@ -50,7 +50,8 @@ from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.curriculum import DataCurriculum
-from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector, power_entries
+from uav_marl.layout import layout_named
+from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector
 
 # Fields that may differ between a checkpoint and the run resuming it.
 #: learner_workers changes no number computed (trainers.parallel), so a run may resume with another.
@@ -103,7 +104,7 @@ def keep_freed_memory() -> None:
 def initial_action_mean(train_config: TrainConfig, agent: str, action_space: Any,
                         num_users: int) -> np.ndarray | None:
     """The starting mean of ``agent``'s Box action that ``initial_power`` asks for (None: zero)."""
-    entries = power_entries(train_config.layout, num_users).get(agent)
+    entries = layout_named(train_config.layout).power_entries(num_users).get(agent)
     if train_config.initial_power == "mid" or entries is None:
         return None
     mean = np.zeros(action_space.shape, np.float32)

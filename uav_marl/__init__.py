@@ -6,6 +6,7 @@ from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.env import ENV_NAME, UAVSemComEnv, env, parallel_env
 from uav_marl.gym_view import GYM_ID
 from uav_marl.gym_view import register as _register_with_gymnasium
+from uav_marl.layout import Layout, layout_named
 from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, LAYOUTS, POWER_AGENT, UAVSemComVector
 
 __version__ = "0.1.0"
@@ -22,9 +23,11 @@ __all__ = [
     "POWER_AGENT",
     "ConfigError",
     "EnvConfig",
+    "Layout",
     "UAVSemComEnv",
     "UAVSemComVector",
     "__version__",
     "env",
+    "layout_named",
     "parallel_env",
 ]

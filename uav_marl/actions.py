@@ -105,20 +105,19 @@ def normalised_actions(sim: UAVSemComVector, channel: np.ndarray, move_m: np.nda
                        power_w: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Actions for every agent of ``sim``'s layout, at eta*, from channels, moves and (B, N) powers in W
     (P_max when None; ignored by the 'ep' layout, which transmits at P_max)."""
-    cfg = sim.config
+    cfg, layout = sim.config, sim.layout_spec
     b, n = sim.num_envs, cfg.num_users
-    eta_action = action_from_eta(best_model_scale(cfg), cfg.eta_min)
-    move = action_from_move(move_m, cfg.max_move_m)
     power_action = np.ones((b, n)) if power_w is None else action_from_power(power_w, cfg.max_power_w)
-    parts = [np.full((b, n), eta_action)]
-    if sim.layout == "hybrid":
-        parts.append(power_action)
-    parts.append(move)
-    actions = {CONTINUOUS_AGENT: np.concatenate(parts, axis=-1).astype(np.float32)}
+    continuous = np.empty((b, layout.continuous_action_size(n)), np.float32)
+    continuous[:, layout.eta_entries(n)] = action_from_eta(best_model_scale(cfg), cfg.eta_min)
+    continuous[:, layout.move_entries(n)] = action_from_move(move_m, cfg.max_move_m)
+    actions = {CONTINUOUS_AGENT: continuous}
+    for agent, entries in layout.power_entries(n).items():
+        if agent not in actions:  # the power agent
+            actions[agent] = np.empty((b, n), np.float32)
+        actions[agent][:, entries] = power_action
     if cfg.channel_action == "joint":
         actions[CHANNEL_AGENT] = joint_channel_code(channel, cfg.num_channels)
     else:
         actions[CHANNEL_AGENT] = channel.astype(np.int64)
-    if sim.layout == "triple":
-        actions[POWER_AGENT] = power_action.astype(np.float32)
     return actions

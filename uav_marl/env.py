@@ -11,7 +11,8 @@ from pettingzoo.utils import parallel_to_aec
 
 from uav_marl import render as rendering
 from uav_marl.config import EnvConfig, from_mapping
-from uav_marl.vector import LAYOUTS, UAVSemComVector, check_layout
+from uav_marl.layout import layout_named
+from uav_marl.vector import UAVSemComVector
 
 ENV_NAME = "uav_semcom_v0"
 # Info arrays of every step (out_of_area is added as a bool; mission_time_s and success at the last step).
@@ -124,7 +125,7 @@ class UAVSemComEnv(ParallelEnv):
                  config: EnvConfig | dict | None = None, max_cycles: int | None = None,
                  engine: str = "kernel", **overrides: Any) -> None:
         super().__init__()
-        check_layout(layout)
+        agents = layout_named(layout).agents
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not allowed; expected None or one of "
                              f"{self.metadata['render_modes']}")
@@ -132,7 +133,7 @@ class UAVSemComEnv(ParallelEnv):
         self.layout = layout
         self.render_mode = render_mode
         self.core = UAVSemComVector(1, layout, self.config, autoreset=False, engine=engine)
-        self.possible_agents = list(LAYOUTS[layout])
+        self.possible_agents = list(agents)
         self.agents: list[str] = []
         self.state_space = self.core.state_space
         # PettingZoo's attribute form of the spaces, for libraries that read the dicts.

@@ -34,11 +34,7 @@ from numba.extending import intrinsic
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
-
-# Where the transmit powers come from, by layout.
-POWER_FROM_CONTINUOUS = 0  # 'hybrid': indices N..2N-1 of the continuous action
-POWER_AT_MAXIMUM = 1  # 'ep': every user at P_max
-POWER_FROM_POWER_AGENT = 2  # 'triple': the power agent's action
+from uav_marl.layout import PowerSource
 
 # Positions in the parameter vector the kernels read (one float64 array: one argument to pass).
 (ETA_MIN, ETA_SPAN, MAX_POWER_W, MAX_MOVE_M, AREA_SIZE_M, TWO_OVER_AREA, HEIGHT_SQ_M2, REF_GAIN,
@@ -76,7 +72,8 @@ def _compiled_inline(function):
     return _compiled(function, inline="always")
 
 
-def kernel_params(config: EnvConfig, power_source: int, cnr_obs_scale: float, cnr_obs_offset: float) -> np.ndarray:
+def kernel_params(config: EnvConfig, power_source: PowerSource, cnr_obs_scale: float,
+                  cnr_obs_offset: float) -> np.ndarray:
     """The kernels' float64 parameter vector, each constant computed as the numpy reference computes it."""
     cfg = config
     params = np.zeros(NUM_PARAMS)
@@ -393,9 +390,9 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
         for n in range(num_users):
             unit_eta = min(max(continuous_action[b, n], -1.0), 1.0)
             eta[b, n] = eta_min + 0.5 * (unit_eta + 1.0) * eta_span
-            if power_source == POWER_FROM_CONTINUOUS:
+            if power_source == PowerSource.CONTINUOUS_ACTION:
                 unit = min(max(continuous_action[b, num_users + n], -1.0), 1.0)
-            elif power_source == POWER_FROM_POWER_AGENT:
+            elif power_source == PowerSource.POWER_AGENT:
                 unit = min(max(power_action[b, n], -1.0), 1.0)
             else:
                 unit = 1.0

@@ -196,7 +196,7 @@ class Planner:
     def __call__(self, observations: dict[str, np.ndarray], sim: UAVSemComVector) -> dict[str, np.ndarray]:
         env_cfg, cfg = sim.config, self.config
         b, n = sim.num_envs, env_cfg.num_users
-        chooses_power = sim.layout != "ep" and cfg.sic_order == "weight"
+        chooses_power = sim.layout_spec.chooses_power and cfg.sic_order == "weight"
         channel = np.zeros((b, n), dtype=np.int64)
         power = np.full((b, n), env_cfg.max_power_w)
         for i in range(b):

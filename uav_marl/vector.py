@@ -36,20 +36,16 @@ from uav_marl.actions import (
 )
 from uav_marl.config import EnvConfig, from_mapping
 from uav_marl.curriculum import check_data_fraction
+from uav_marl.layout import LAYOUTS_BY_NAME, Layout, PowerSource, layout_named
 
-LAYOUTS: dict[str, tuple[str, ...]] = {
-    "hybrid": (CHANNEL_AGENT, CONTINUOUS_AGENT),
-    "ep": (CHANNEL_AGENT, CONTINUOUS_AGENT),
-    "triple": (CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT),
-}
+# Each layout's agents, by layout name (what the command lines and trainers choose from).
+LAYOUTS: dict[str, tuple[str, ...]] = {name: layout.agents for name, layout in LAYOUTS_BY_NAME.items()}
 
 ENGINES = ("kernel", "reference")
 
 # Fading values drawn ahead per copy: 128 slots up to N x M = 128, fewer slots beyond, so that the
 # block of a copy stays at 128 KiB whatever N and M.
 FADING_BLOCK_VALUES = 128 * 128
-POWER_SOURCES = {"hybrid": kernel.POWER_FROM_CONTINUOUS, "ep": kernel.POWER_AT_MAXIMUM,
-                 "triple": kernel.POWER_FROM_POWER_AGENT}
 
 
 def fading_block_slots(num_users: int, num_channels: int) -> int:
@@ -60,25 +56,6 @@ def fading_block_slots(num_users: int, num_channels: int) -> int:
 def _is_integer(value: Any) -> bool:
     """A Python or numpy integer (not a bool, not a float with an integral value)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
-def check_layout(layout: str) -> str:
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout: {layout!r} is not allowed; expected one of {', '.join(LAYOUTS)}")
-    return layout
-
-
-def continuous_has_power(layout: str) -> bool:
-    """Whether the continuous agent's action holds the transmit powers (only in 'hybrid')."""
-    return layout == "hybrid"
-
-
-def power_entries(layout: str, num_users: int) -> dict[str, slice]:
-    """Which entries of which agent's action are the N transmit powers: the continuous agent's
-    N..2N-1 in 'hybrid' (after the N model scales), the whole power agent's in 'triple', none in 'ep'."""
-    if continuous_has_power(layout):
-        return {CONTINUOUS_AGENT: slice(num_users, 2 * num_users)}
-    return {POWER_AGENT: slice(0, num_users)} if layout == "triple" else {}
 
 
 def observation_sizes(config: EnvConfig) -> dict[str, int]:
@@ -94,22 +71,21 @@ def observation_sizes(config: EnvConfig) -> dict[str, int]:
     }
 
 
-def build_spaces(config: EnvConfig, layout: str) -> tuple[dict[str, spaces.Space], dict[str, spaces.Space],
-                                                          spaces.Box]:
+def build_spaces(config: EnvConfig, layout: Layout) -> tuple[dict[str, spaces.Space], dict[str, spaces.Space],
+                                                             spaces.Box]:
     """Observation spaces, action spaces (per agent) and the state space, built once per env."""
     n, m = config.num_users, config.num_channels
     sizes = observation_sizes(config)
     obs_spaces: dict[str, spaces.Space] = {}
     act_spaces: dict[str, spaces.Space] = {}
-    for agent in LAYOUTS[check_layout(layout)]:
+    for agent in layout.agents:
         obs_spaces[agent] = spaces.Box(-1.0, 1.0, (sizes[agent],), np.float32)
     if config.channel_action == "joint":
         act_spaces[CHANNEL_AGENT] = spaces.Discrete((m + 1) ** n)
     else:
         act_spaces[CHANNEL_AGENT] = spaces.MultiDiscrete(np.full(n, m + 1, dtype=np.int64))
-    cont_dim = 2 * n + 2 if continuous_has_power(layout) else n + 2
-    act_spaces[CONTINUOUS_AGENT] = spaces.Box(-1.0, 1.0, (cont_dim,), np.float32)
-    if layout == "triple":
+    act_spaces[CONTINUOUS_AGENT] = spaces.Box(-1.0, 1.0, (layout.continuous_action_size(n),), np.float32)
+    if layout.has_power_agent:
         act_spaces[POWER_AGENT] = spaces.Box(-1.0, 1.0, (n,), np.float32)
     state_space = spaces.Box(-1.0, 1.0, (sizes["state"],), np.float32)
     return obs_spaces, act_spaces, state_space
@@ -129,7 +105,8 @@ class UAVSemComVector:
 
     Args:
         num_envs: B, number of copies.
-        layout: 'hybrid', 'ep' or 'triple'.
+        layout: 'hybrid', 'ep' or 'triple' (``layout``; ``layout_spec`` is its
+            :class:`~uav_marl.layout.Layout`).
         config: an :class:`EnvConfig` (defaults if None).
         autoreset: reset finished copies inside ``step`` (their last observation is returned in
             ``infos['final_obs']``). With ``autoreset=False`` (the ParallelEnv's B = 1 view, and
@@ -168,12 +145,12 @@ class UAVSemComVector:
                             f"{type(config).__name__}")
         self.config = config if config is not None else EnvConfig()
         self.full_data_bits = self.config.data_bits  # what data_fraction 1 means (set_data_bits changes config)
-        self.layout = check_layout(layout)
+        self.layout_spec = layout_named(layout)
+        self.layout = layout
         self.num_envs = int(num_envs)
         self.autoreset = autoreset
-        self.agents: tuple[str, ...] = LAYOUTS[layout]
-        self._obs_spaces, self._act_spaces, self.state_space = build_spaces(self.config, layout)
-        self._power_entries = power_entries(layout, self.config.num_users)
+        self.agents: tuple[str, ...] = self.layout_spec.agents
+        self._obs_spaces, self._act_spaces, self.state_space = build_spaces(self.config, self.layout_spec)
         cfg = self.config
         self._n, self._m = cfg.num_users, cfg.num_channels
         self._weights = cfg.quality_weights
@@ -183,7 +160,8 @@ class UAVSemComVector:
         self._cnr_scale = 2.0 / (high_db - low_db)
         self._cnr_offset = -1.0 - self._cnr_scale * (low_db + 10.0 * np.log10(overhead_cnr))
         self._max_steps = cfg.max_steps
-        self._kernel_params = kernel.kernel_params(cfg, POWER_SOURCES[layout], self._cnr_scale, self._cnr_offset)
+        self._kernel_params = kernel.kernel_params(cfg, self.layout_spec.power_source, self._cnr_scale,
+                                                  self._cnr_offset)
         sizes = observation_sizes(cfg)
         self._obs_channel_size, self._obs_continuous_size = sizes[CHANNEL_AGENT], sizes[CONTINUOUS_AGENT]
         self._agent_names = frozenset(self.agents)
@@ -224,7 +202,7 @@ class UAVSemComVector:
         bits, capped at the new U, so U_res / U stays in [0, 1]; their observations and utility
         weights use the new U from the next step. ConfigError (naming ``data_bits``) outside its range."""
         self.config = self.config.replace(data_bits=float(data_bits))
-        self._kernel_params = kernel.kernel_params(self.config, POWER_SOURCES[self.layout], self._cnr_scale,
+        self._kernel_params = kernel.kernel_params(self.config, self.layout_spec.power_source, self._cnr_scale,
                                                    self._cnr_offset)
         self.remaining_bits = np.minimum(self.remaining_bits, self.config.data_bits)
 
@@ -393,11 +371,12 @@ class UAVSemComVector:
         cfg, b, n = self.config, self.num_envs, self._n
         channel = self._decode_channel(actions[CHANNEL_AGENT])
         cont = self._continuous(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT])
-        eta = eta_from_action(cont[:, :n], cfg.eta_min)
-        move = move_from_action(cont[:, -2:], cfg.max_move_m)
-        if self.layout == "hybrid":
-            power = power_from_action(cont[:, self._power_entries[CONTINUOUS_AGENT]], cfg.max_power_w)
-        elif self.layout == "triple":
+        layout = self.layout_spec
+        eta = eta_from_action(cont[:, layout.eta_entries(n)], cfg.eta_min)
+        move = move_from_action(cont[:, layout.move_entries(n)], cfg.max_move_m)
+        if layout.power_source == PowerSource.CONTINUOUS_ACTION:
+            power = power_from_action(cont[:, layout.power_entries(n)[CONTINUOUS_AGENT]], cfg.max_power_w)
+        elif layout.power_source == PowerSource.POWER_AGENT:
             power = power_from_action(self._continuous(POWER_AGENT, actions[POWER_AGENT]), cfg.max_power_w)
         else:  # Equal Power benchmark: every user at P_max.
             power = np.full((b, n), cfg.max_power_w)
@@ -474,7 +453,7 @@ class UAVSemComVector:
         (channel, power_w, eta, rate, delivered, remaining, quality, energy, user_utility, utility_weight, uav_xy_m,
          out_of_area, terminated, truncated, channel_reward, continuous_reward), observations = advance(actions)
         rewards = {CHANNEL_AGENT: channel_reward, CONTINUOUS_AGENT: continuous_reward}
-        if POWER_AGENT in self.agents:
+        if self.layout_spec.has_power_agent:
             rewards[POWER_AGENT] = channel_reward
         done = terminated | truncated
         info: dict[str, Any] = {
@@ -505,7 +484,7 @@ class UAVSemComVector:
         channel = self._kernel_input(channel, np.int64)
         continuous = self._kernel_input(self._batched(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT],
                                                       self._act_spaces[CONTINUOUS_AGENT].shape), np.float64)
-        if self.layout == "triple":
+        if self.layout_spec.has_power_agent:
             power = self._kernel_input(self._batched(POWER_AGENT, actions[POWER_AGENT],
                                                      self._act_spaces[POWER_AGENT].shape), np.float64)
         else:
@@ -599,7 +578,7 @@ class UAVSemComVector:
 
     def _observation_dict(self, channel: np.ndarray, continuous: np.ndarray) -> dict[str, np.ndarray]:
         obs = {CHANNEL_AGENT: channel, CONTINUOUS_AGENT: continuous}
-        if POWER_AGENT in self.agents:
+        if self.layout_spec.has_power_agent:
             obs[POWER_AGENT] = continuous.copy()
         return obs
 

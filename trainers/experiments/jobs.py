@@ -23,9 +23,9 @@ from uav_marl.actions import best_model_scale
 from uav_marl.baselines import BASELINES
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.evaluation import run_episodes
+from uav_marl.layout import HYBRID, layout_named
 from uav_marl.planning import mission_time_lower_bound_s
 from uav_marl.stats import mean_ci95
-from uav_marl.vector import power_entries
 
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
 #: Bump when the meaning of a job's result changes, so old rows stop matching.
@@ -79,7 +79,7 @@ class Job:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def _hashed_train(self) -> dict[str, Any]:
-        has_powers = bool(power_entries(self.train["layout"], self.env["num_users"]))
+        has_powers = layout_named(self.train["layout"]).chooses_power
         has_curriculum = self.train.get("curriculum_data_fraction", 1.0) < 1.0
         return {key: value for key, value in self.train.items()
                 if not (key in ADDED_SINCE_SCHEMA_1 and value == ADDED_SINCE_SCHEMA_1[key])
@@ -171,7 +171,7 @@ def run_job(job: Job, out_dir: str | Path) -> dict[str, Any]:
                 row["history"] = job.history
             layout = layout_of(job.method)
         else:
-            policy, layout = BASELINES[job.method](job.seed), "hybrid"
+            policy, layout = BASELINES[job.method](job.seed), HYBRID.name
         result = run_episodes(policy, env, layout, job.eval_episodes, job.eval_seed)
         times = result["mission_time_s"]
         mean, half = mean_ci95(times)
