@@ -4,6 +4,9 @@ vector API conventions, and bad input."""
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
@@ -11,6 +14,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from uav_marl.gym_vector import CentralisedVectorEnv
 from uav_marl.gym_view import CentralisedEnv
 
+ROOT = Path(__file__).resolve().parents[1]
 # Little data and a short T_max: random actions finish some missions and run out of time in others.
 SHORT = {"max_time_s": 6.0}
 
@@ -108,3 +112,14 @@ def test_bad_input():
         CentralisedVectorEnv(2, observation="pixels")
     with pytest.raises(ValueError, match="options"):
         env.reset(options={"data_fraction": 0.5})
+
+
+def test_adapter_speed_benchmark_runs(capsys):
+    """benchmarks/adapter_speed.py on a tiny budget: it works and prints positive rates (not how fast)."""
+    spec = importlib.util.spec_from_file_location("adapter_speed", ROOT / "benchmarks" / "adapter_speed.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(["--copies", "2", "--duration", "0.02", "--repeats", "1", "--libraries", "gymnasium"])
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| gymnasium")][0]
+    batched, per_copy = (float(cell.replace(",", "")) for cell in row.split("|")[2:4])
+    assert batched > 0 and per_copy > 0
