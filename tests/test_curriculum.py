@@ -96,19 +96,27 @@ def test_wrapped_parallel_env_follows_its_own_steps():
     assert view.data_fraction == 1.0  # 80 env steps = 20% of 400
 
 
-def test_episode_result_through_autoresetting_vector_wrappers():
-    """mission_time_s and success reach the caller of a vector env that resets finished copies."""
+@pytest.mark.parametrize(("num_cpus", "base_class"), [(0, "gymnasium"), (2, "gymnasium"), (0, "stable_baselines3")])
+def test_episode_result_through_supersuit_vector_envs(num_cpus, base_class):
+    """mission_time_s and success reach the caller of SuperSuit's vector envs, which reset finished
+    copies (with num_cpus > 0 inside their worker processes)."""
     ss = pytest.importorskip("supersuit")
+    pytest.importorskip(base_class)
     from uav_marl.wrappers import homogenize
 
-    vec = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(homogenize(parallel_env("hybrid", max_time_s=3.0))),
-                                2, num_cpus=0, base_class="gymnasium")
-    vec.reset(seed=0)
-    for _ in range(3):
-        *_, truncations, infos = vec.step(np.zeros((vec.num_envs, *vec.action_space.shape), np.float32))
-    assert truncations.all() and len(infos) == 2 * len(LAYOUTS["hybrid"])
-    assert all(info["mission_time_s"] == 3.0 and info["success"] is False for info in infos)
-    vec.close()
+    markov = ss.pettingzoo_env_to_vec_env_v1(homogenize(parallel_env("hybrid", max_time_s=3.0)))
+    vec = ss.concat_vec_envs_v1(markov, 2, num_cpus=num_cpus, base_class=base_class)
+    vec.reset()
+    try:
+        for _ in range(3):
+            *_, done, infos = vec.step(np.zeros((vec.num_envs, *vec.action_space.shape), np.float32))
+        assert np.asarray(done).all() and len(infos) == 2 * len(LAYOUTS["hybrid"])
+        assert all(info["mission_time_s"] == 3.0 and info["success"] is False for info in infos)
+    finally:
+        vec.close()
+
+
+def test_episode_result_through_gymnasium_sync_vector_env():
     for mode in AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP:
         sync = SyncVectorEnv([lambda: CentralisedEnv("hybrid", flatten=True, max_time_s=3.0)] * 2, autoreset_mode=mode)
         sync.reset(seed=0)
