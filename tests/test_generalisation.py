@@ -6,11 +6,14 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from trainers.cli import main as uav_main
 from trainers.config import TrainConfig
 from trainers.loop import train
-from uav_marl.config import EnvConfig
+from trainers.per_user import PerUserActor, PerUserCritic
+from uav_marl.config import ConfigError, EnvConfig
+from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector
 
 TINY = dict(num_envs=2, rollout_steps=4, steps=8, episodes=None, hidden_sizes=(8,))
 
@@ -45,3 +48,71 @@ def test_an_incompatible_config_is_one_error_naming_what_differs(mlp_run, capsys
     assert "mat1" not in err and "Traceback" not in err
     assert uav_main(["evaluate", str(mlp_run), "--set", "train.seed=3"]) == 2
     assert "EnvConfig fields only" in capsys.readouterr().err
+
+
+def _permuted(obs: torch.Tensor, perm: torch.Tensor, n: int, m: int, positions: bool) -> torch.Tensor:
+    """The observation with the users in the order ``perm`` (the global entries where they were)."""
+    b = obs.shape[0]
+    parts = [obs[:, :n][:, perm], obs[:, n:n + n * m].reshape(b, n, m)[:, perm].reshape(b, -1)]
+    k = n + n * m
+    if positions:
+        parts += [obs[:, k:k + 2], obs[:, k + 2:k + 2 + 2 * n].reshape(b, n, 2)[:, perm].reshape(b, -1)]
+    return torch.cat(parts, -1)
+
+
+@pytest.mark.parametrize("layout", ["hybrid", "triple"])
+def test_per_user_networks_act_at_any_n_and_are_permutation_equivariant(layout):
+    torch.manual_seed(0)
+    config, env = TrainConfig(layout=layout, network="deepsets"), EnvConfig(randomize_users=True)
+    agents = UAVSemComVector(1, layout, env).agents
+    actors = {a: PerUserActor(a, layout, env, config, None, 5 if a == CONTINUOUS_AGENT else 0) for a in agents}
+    critic = PerUserCritic(CONTINUOUS_AGENT, env, config)
+    sizes = {a: sum(p.numel() for p in net.parameters()) for a, net in actors.items()}
+    assert sizes == {a: sum(p.numel() for p in PerUserActor(a, layout, env.replace(num_users=9), config).parameters())
+                     for a in agents}  # no parameter depends on N
+    for n in (3, 9):
+        sim = UAVSemComVector(4, layout, env.replace(num_users=n))
+        obs, _ = sim.reset(seed=1)
+        perm = torch.randperm(n)
+        for agent, actor in actors.items():
+            o = torch.as_tensor(obs[agent])
+            dist, swapped = actor(o), actor(_permuted(o, perm, n, 3, agent != CHANNEL_AGENT))
+            action = dist.mode()
+            assert tuple(action.shape[1:]) == sim.action_space(agent).shape
+            if agent == CHANNEL_AGENT:
+                torch.testing.assert_close(swapped.log_p, dist.log_p[:, perm])
+                continue
+            per_user = action.shape[-1] // n
+            means = dist.mean[:, :per_user * n].reshape(4, per_user, n)[:, :, perm].reshape(4, -1)
+            torch.testing.assert_close(swapped.mean[:, :per_user * n], means)
+            torch.testing.assert_close(swapped.mean[:, per_user * n:], dist.mean[:, per_user * n:])
+            if agent == CONTINUOUS_AGENT:
+                torch.testing.assert_close(critic(_permuted(o, perm, n, 3, True)), critic(o))
+
+
+MIX = dict(TINY, steps=8 * 6, network="deepsets", num_users_mix=(3, 4, 6), learner_workers=0)
+MIX_ENV = EnvConfig(ref_gain_db=-30.0, randomize_users=True, max_time_s=10.0)
+
+
+def test_a_mix_of_n_trains_in_turn_resumes_exactly_and_is_evaluated_at_any_n(tmp_path, capsys):
+    whole = train(TrainConfig(**MIX), MIX_ENV, out_dir=tmp_path / "whole")
+    part = tmp_path / "part"
+    train(TrainConfig(**MIX), MIX_ENV, out_dir=part, stop_after_updates=4)  # stops at N = 4's second turn
+    resumed = train(TrainConfig(**MIX), MIX_ENV, out_dir=part, resume=True)
+    assert resumed.history["mission_time_s"].tolist() == whole.history["mission_time_s"].tolist()
+    assert [u["losses/channel_agent/policy_loss"] for u in resumed.updates] == \
+        [u["losses/channel_agent/policy_loss"] for u in whole.updates]
+    scope = torch.load(part / "checkpoint.pt", weights_only=True)["policy_scope"]
+    assert scope["num_users"] == "any" and scope["trained_num_users"] == [3, 4, 6]
+    assert uav_main(["evaluate", str(part), "--episodes", "2", "--deterministic", "--set", "num_users=12",
+                     "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["env_config"]["num_users"] == 12
+    assert uav_main(["evaluate", str(part), "--episodes", "2", "--set", "num_channels=2", "--overwrite"]) == 2
+    assert "num_channels 2" in capsys.readouterr().err
+
+
+def test_a_mix_needs_a_per_user_network():
+    with pytest.raises(ConfigError, match="num_users_mix: .* needs network 'deepsets'"):
+        TrainConfig(num_users_mix=(4, 8))
+    with pytest.raises(ConfigError, match="normalize_obs: true is not offered with network 'deepsets'"):
+        train(TrainConfig(**{**MIX, "normalize_obs": True}), MIX_ENV)

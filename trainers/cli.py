@@ -42,7 +42,8 @@ RLLIB_FLAGS = (("num_env_runners", "--num-env-runners"), ("envs_per_env_runner",
                ("address", "--address"), ("no_ship_package", "--no-ship-package"), ("tune", "--tune"))
 # What a resumed run takes from its checkpoint, so these flags cannot change it.
 CONFIG_FLAGS = (("agents", "--agents"), ("power", "--power"), ("layout", "--layout"), ("config", "--config"),
-                ("env_config", "--env-config"), ("seed", "--seed"), ("num_envs", "--num-envs"))
+                ("env_config", "--env-config"), ("seed", "--seed"), ("num_envs", "--num-envs"),
+                ("num_users_mix", "--num-users-mix"))
 
 
 def train_parser() -> argparse.ArgumentParser:
@@ -72,6 +73,9 @@ def train_parser() -> argparse.ArgumentParser:
     budget.add_argument("--steps", type=int, default=None, help="budget in env steps (slots summed over copies)")
     p.add_argument("--num-envs", type=int, default=None,
                    help="B, copies stepped together (RLlib: split over the env runners)")
+    p.add_argument("--num-users-mix", type=users_mix, default=None, metavar="N,N,... or LOW-HIGH",
+                   help="train one policy on several N, one rollout per N in turn (e.g. 4-8); needs "
+                        "--set train.network=deepsets, a per-user network that acts at any N")
     p.add_argument("--out", help="run directory (default runs/<layout>_s<seed>_<time>; RLlib: "
                                  "runs/rllib-<layout>-s<seed>)")
     p.add_argument("--resume", action="store_true",
@@ -91,6 +95,17 @@ def train_parser() -> argparse.ArgumentParser:
                        help="with --address: do not ship uav_marl/trainers through runtime_env (workers have them)")
     rllib.add_argument("--tune", action="store_true", help="run through ray.tune.Tuner instead of a plain loop")
     return p
+
+
+def users_mix(text: str) -> list[int]:
+    """``--num-users-mix``: ``4-8`` (every N from 4 to 8) or ``4,6,8``."""
+    try:
+        if "-" in text:
+            low, high = (int(part) for part in text.split("-"))
+            return list(range(low, high + 1))
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected N,N,... or LOW-HIGH, e.g. 4-8") from None
 
 
 def _given(args: argparse.Namespace, flags: tuple[tuple[str, str], ...]) -> list[str]:
@@ -123,6 +138,8 @@ def configs_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser)
         train_values["seed"] = args.seed
     if args.num_envs is not None:
         train_values["num_envs"] = args.num_envs
+    if args.num_users_mix is not None:
+        train_values["num_users_mix"] = args.num_users_mix
     train_config, env_config = build_configs(train_values, env_values)
     return _with_budget(args, train_config), env_config
 

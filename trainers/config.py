@@ -123,6 +123,14 @@ class TrainConfig:
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
+    network: str = _spec("mlp", "every agent's actor and critic: 'mlp' (MLPs over the whole observation, sized for "
+                         "the env's N and M) or 'deepsets' (per-user, permutation-equivariant networks whose "
+                         "parameters do not depend on N, trainers/per_user.py: the policy acts at any N)",
+                         choices=("mlp", "deepsets"))
+    num_users_mix: tuple[int, ...] = _spec((), "N of the training episodes, one rollout (and update) per N in turn, "
+                                           "each N with its own num_envs copies whose episodes go on at its next "
+                                           "turn; empty: the env's num_users alone; needs network 'deepsets'",
+                                           low=1, high=64)
     initial_power: str = _spec("max", "where the power dimensions' mean starts: 'max' (the head's bias at "
                                "the top of the range, P_max: the equal-power point, which the planner finds "
                                "optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the "
@@ -153,6 +161,11 @@ class TrainConfig:
         if not 1 <= len(self.hidden_sizes) <= MAX_HIDDEN_LAYERS:
             raise ConfigError(f"hidden_sizes: {len(self.hidden_sizes)} hidden layers; allowed 1 to "
                               f"{MAX_HIDDEN_LAYERS}")
+        if self.num_users_mix and self.network != "deepsets":
+            raise ConfigError(f"num_users_mix: {list(self.num_users_mix)} needs network 'deepsets' (an 'mlp' "
+                              f"network is sized for one N); set train.network=deepsets")
+        if len(set(self.num_users_mix)) != len(self.num_users_mix):
+            raise ConfigError(f"num_users_mix: {list(self.num_users_mix)} names an N twice")
         if self.num_minibatches > self.num_envs * self.rollout_steps:
             raise ConfigError(f"num_minibatches: {self.num_minibatches} exceeds the rollout size "
                               f"num_envs * rollout_steps = {self.num_envs * self.rollout_steps}")

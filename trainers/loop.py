@@ -44,6 +44,7 @@ from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
 from trainers.parallel import LearnerGroup
+from trainers.per_user import per_user_networks
 from trainers.policy_scope import policy_scope
 from trainers.ppo import PPOLearner
 from trainers.rundir import hold_directory
@@ -137,13 +138,14 @@ def build_learners(train_config: TrainConfig, env_config: EnvConfig,
             utility_dims = etas if train_config.utility_advantage else 0
             per_user = train_config.channel_head == "per_user" and agent == CHANNEL_AGENT
             action_space = probe.action_space(agent)
+            initial_mean = initial_action_mean(train_config, agent, action_space, env_config.num_users)
+            networks = None if train_config.network == "mlp" else \
+                per_user_networks(agent, env_config, train_config, initial_mean, etas, bool(utility_dims))
             learners[agent] = PPOLearner(probe.observation_space(agent), action_space,
                                          train_config, seed=learner_seed, utility_dims=utility_dims,
                                          user_channels=(env_config.num_users, env_config.num_channels)
-                                         if per_user else None,
-                                         initial_mean=initial_action_mean(train_config, agent, action_space,
-                                                                          env_config.num_users),
-                                         model_scale_dims=etas)
+                                         if per_user and networks is None else None,
+                                         initial_mean=initial_mean, model_scale_dims=etas, networks=networks)
     return learners
 
 
@@ -295,12 +297,19 @@ class TrainingRun:
         seed_everything(cfg.seed)
         self.learners = build_learners(cfg, env_config, learners)
         self.agents = tuple(self.learners)
-        self.sim = UAVSemComVector(cfg.num_envs, cfg.layout, env_config, autoreset=True)
+        # One simulator per N of num_users_mix (the env's N alone without one); each rollout plays one, in
+        # turn, and the others' copies wait, their observations and running returns in ``paused``.
+        self.sims = [UAVSemComVector(cfg.num_envs, cfg.layout, config, autoreset=True)
+                     for config in training_env_configs(cfg, env_config)]
+        self.paused: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None] = [None] * len(self.sims)
         if checkpoint is None:
             env_seed, _ = derived_seeds(cfg.seed, len(self.agents))
-            obs, _ = self.sim.reset(seed=env_seed)
-            self.state = RunState(obs=obs, ep_return={a: np.zeros(cfg.num_envs) for a in self.agents},
-                                  history=EpisodeTracker.empty_history(self.agents))
+            for k, sim in enumerate(self.sims):
+                obs, _ = sim.reset(seed=env_seed + k * cfg.num_envs)
+                self.paused[k] = (obs, {a: np.zeros(cfg.num_envs) for a in self.agents})
+            obs, ep_return = self.paused[0]
+            self.paused[0] = None
+            self.state = RunState(obs=obs, ep_return=ep_return, history=EpisodeTracker.empty_history(self.agents))
         else:
             self.state = self._restore(checkpoint)
         if out is not None:
@@ -318,6 +327,19 @@ class TrainingRun:
         self.started = time.perf_counter()
         self.start_step = self.state.global_step
 
+    @property
+    def sim(self) -> UAVSemComVector:
+        """The simulator whose turn it is: the one N of the mix that the next rollout plays."""
+        return self.sims[self.state.update % len(self.sims)]
+
+    def _next_turn(self) -> None:
+        """After an update, the next N of the mix takes over: its copies' observations and running returns."""
+        if len(self.sims) == 1:
+            return
+        done, coming = (self.state.update - 1) % len(self.sims), self.state.update % len(self.sims)
+        self.paused[done] = (self.state.obs, self.state.ep_return)
+        (self.state.obs, self.state.ep_return), self.paused[coming] = self.paused[coming], None
+
     def _restore(self, checkpoint: dict[str, Any]) -> RunState:
         loop = checkpoint["loop"]  # load_checkpoint has checked its counters
         updates, history = logged_rows(self.out, self.agents, loop["update"], loop["episodes"])
@@ -325,12 +347,26 @@ class TrainingRun:
             for agent in self.agents:
                 self.learners[agent].load_state_dict(checkpoint["learners"][agent])
             state = RunState.from_payload(loop, self.agents, history, updates)
-            self.sim.set_state(from_storable(checkpoint["env"]))
+            if len(self.sims) == 1:
+                self.sims[0].set_state(from_storable(checkpoint["env"]))
+            else:
+                self._restore_mix(checkpoint)
             torch.set_rng_state(checkpoint["torch_rng"])
         except (KeyError, RuntimeError, ValueError, TypeError) as err:
             raise CheckpointError(f"checkpoint {checkpoint['path']} does not fit this configuration: "
                                   f"{str(err).splitlines()[0][:300]}") from None
         return state
+
+    def _restore_mix(self, checkpoint: dict[str, Any]) -> None:
+        """The simulators of every N of the mix and the waiting copies' observations and returns."""
+        for sim, sim_state in zip(self.sims, checkpoint["env"], strict=True):
+            sim.set_state(from_storable(sim_state))
+        self.paused = [None if entry is None else
+                       ({a: np.asarray(entry["obs"][a], np.float32) for a in self.agents},
+                        {a: np.asarray(entry["ep_return"][a], np.float64) for a in self.agents})
+                       for entry in from_storable(checkpoint["paused"])]
+        if len(self.paused) != len(self.sims):
+            raise ValueError(f"paused: {len(self.paused)} entries for {len(self.sims)} sizes of the mix")
 
     def budget_spent(self) -> float:
         if self.cfg.episodes is not None:
@@ -378,6 +414,7 @@ class TrainingRun:
         self.state.updates.append(row)
         self.logger.episodes([r.csv_row() for r in finished])
         self.logger.update(row)
+        self._next_turn()
         return row
 
     def save(self) -> None:
@@ -390,9 +427,13 @@ class TrainingRun:
             "policy_scope": scope_of(self.cfg, self.env_config),
             "learners": self.group.state_dicts(),
             "loop": self.state.to_payload(self.wall_time_s()),
-            "env": to_storable(self.sim.get_state()),
+            "env": (to_storable(self.sim.get_state()) if len(self.sims) == 1 else
+                    [to_storable(sim.get_state()) for sim in self.sims]),
             "torch_rng": torch.get_rng_state(),
         }
+        if len(self.sims) > 1:
+            payload["paused"] = [None if entry is None else to_storable({"obs": entry[0], "ep_return": entry[1]})
+                                 for entry in self.paused]
         save_checkpoint(payload, self.out / CHECKPOINT_NAME)
 
     def result(self) -> TrainResult:
@@ -511,6 +552,18 @@ def load_learners(path: str | Path) -> tuple[dict[str, Learner], TrainConfig, En
     return learners, train_config, env_config
 
 
+def training_env_configs(train_config: TrainConfig, env_config: EnvConfig) -> list[EnvConfig]:
+    """The EnvConfig of every N the run trains on: ``env_config`` at each N of ``num_users_mix`` (its own
+    placement from placement_seed, or random ones), or ``env_config`` alone without a mix."""
+    if not train_config.num_users_mix:
+        return [env_config]
+    if env_config.user_positions_m is not None:
+        raise ConfigError("num_users_mix: the explicit user_positions_m fix N; draw the placements from "
+                          "placement_seed or set randomize_users")
+    return [env_config.replace(num_users=n) for n in train_config.num_users_mix]
+
+
 def scope_of(train_config: TrainConfig, env_config: EnvConfig) -> dict[str, Any]:
     """What the policy of a run with these configs can act on (:func:`trainers.policy_scope.policy_scope`)."""
-    return policy_scope(env_config, train_config.layout)
+    return policy_scope(env_config, train_config.layout, any_num_users=train_config.network == "deepsets",
+                        trained_num_users=train_config.num_users_mix or None)

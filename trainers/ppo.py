@@ -399,27 +399,33 @@ class PPOLearner:
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Space, config: TrainConfig,
                  seed: int = 0, utility_dims: int = 0, user_channels: tuple[int, int] | None = None,
-                 initial_mean: np.ndarray | None = None, model_scale_dims: int = 0) -> None:
+                 initial_mean: np.ndarray | None = None, model_scale_dims: int = 0,
+                 networks: tuple[nn.Module, nn.Module, nn.Module | None] | None = None) -> None:
         self.config = config
         self.action_space = action_space
         self.obs_dim = int(np.prod(observation_space.shape))
-        self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean, model_scale_dims)
-        self.critic = Critic(self.obs_dim, config)
+        if networks is None:
+            self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean, model_scale_dims)
+            self.critic = Critic(self.obs_dim, config)
+        else:
+            self.actor, self.critic, utility_critic = networks
         self.is_box = isinstance(action_space, spaces.Box)
         if utility_dims and not (self.is_box and 0 < utility_dims < int(action_space.shape[0])):
             raise ValueError(f"utility_dims: {utility_dims} needs a Box action with more than that many dimensions")
         self.utility_dims = int(utility_dims)
         params = list(self.actor.parameters()) + list(self.critic.parameters())
         if self.utility_dims:
-            self.utility_critic = Critic(self.obs_dim, config, outputs=self.utility_dims)
+            self.utility_critic = Critic(self.obs_dim, config, outputs=self.utility_dims) if networks is None \
+                else utility_critic
             params += list(self.utility_critic.parameters())
         # foreach: one multi-tensor kernel per step of the Adam update instead of a Python loop over the
         # parameters (torch uses the loop on CPU by default); same arithmetic per element, same results.
         self.optimizer = torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_eps, foreach=True)
         self.generator = torch.Generator().manual_seed(int(seed))
-        if self.is_box:
-            self._low = torch.as_tensor(action_space.low, dtype=torch.float32)
-            self._high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        if self.is_box:  # one number where every entry has the same bound: it fits an action at any N
+            self._low, self._high = (torch.as_tensor(bound.flat[0] if np.all(bound == bound.flat[0]) else bound,
+                                                     dtype=torch.float32) for bound in (action_space.low,
+                                                                                        action_space.high))
         self.obs_stats = RunningMeanVar(self.obs_dim) if config.normalize_obs else None
         self.num_updates = 0
         self._reset_buffer()
@@ -558,7 +564,7 @@ class PPOLearner:
         if utility is not None:
             # eta changes nothing but this slot's utility, so its advantage is w_n (u_n - V_u,n(s)):
             # no bootstrapping, and none of the time and failure returns' noise (docs/training.md).
-            weight, utility_value, user_utility = (part.reshape(n, self.utility_dims) for part in utility)
+            weight, utility_value, user_utility = (part.reshape(n, -1) for part in utility)
             batch.update(utility_weight=weight, user_utility=user_utility,
                          utility_advantages=weight * (user_utility - utility_value))
         return batch
@@ -572,8 +578,9 @@ class PPOLearner:
         entropy = dist.entropy().mean()
         if self.utility_dims:
             dim_ratio = dist.log_prob_dims(batch["actions"][mb]) - batch["logp"][mb]
-            eta_log_ratio = dim_ratio[:, :self.utility_dims]
-            log_ratio = dim_ratio[:, self.utility_dims:].sum(-1)
+            etas = batch["utility_weight"].shape[-1]  # N of this rollout (any N with network 'deepsets')
+            eta_log_ratio = dim_ratio[:, :etas]
+            log_ratio = dim_ratio[:, etas:].sum(-1)
             total_log_ratio = log_ratio + eta_log_ratio.sum(-1)
         else:
             log_ratio = total_log_ratio = dist.log_prob(batch["actions"][mb]) - batch["logp"][mb]

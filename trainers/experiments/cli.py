@@ -24,9 +24,10 @@ from uav_marl.config import ConfigError
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="uav-marl experiment",
                                      description="Regenerate a figure of the paper (Sec. V) from seeded runs.")
-    parser.add_argument("name", choices=(*EXPERIMENTS, "all", "report"),
+    parser.add_argument("name", choices=(*EXPERIMENTS, "all", "report", "generalisation"),
                         help="users (Fig. 4), datasize (Fig. 5b), lambda (Fig. 5a), training (Fig. 6), all; "
-                        "or report: the paper's claims checked against the runs under --out (OUT/claims.md)")
+                        "or report: the paper's claims checked against the runs under --out (OUT/claims.md); "
+                        "or generalisation: learned policies on held-out placements and N (not in 'all')")
     parser.add_argument("--seeds", type=int, help="seeds per point (default: the spec's, 5 in the packaged specs)")
     parser.add_argument("--episodes", type=int, help="training episodes per learner (overrides the spec)")
     parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per job (spec default: 100)")
@@ -73,6 +74,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--{option.replace('_', '-')}: {value} is out of range; allowed [1, inf)")
     if args.config and args.name == "all":
         parser.error("--config names one experiment; it cannot be used with 'all'")
+    if args.name == "generalisation":
+        return _generalisation(args)
     if args.name == "report":
         overrides = {"quick": args.quick, "seeds": args.seeds, "train_episodes": args.episodes,
                      "eval_episodes": args.eval_episodes}
@@ -130,6 +133,24 @@ def missing_extra(experiment: Experiment) -> str | None:
         return None
     return (f"uav-marl experiment {experiment.spec.name}: its learners ({', '.join(learners)}) need the training "
             f"extra (torch): pip install 'uav-marl[train]'")
+
+
+def _generalisation(args: argparse.Namespace) -> int:
+    """``uav-marl experiment generalisation``: trains what is missing, evaluates, writes its files."""
+    from trainers.experiments.generalisation import load_generalisation, run_generalisation
+
+    try:
+        experiment = load_generalisation(args.config, quick=args.quick, seeds=args.seeds,
+                                         train_episodes=args.episodes, eval_episodes=args.eval_episodes)
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) / "generalisation"
+    with hold_directory(out, "results folder"):
+        report = run_generalisation(experiment, args.out, log=print if not args.no_progress else lambda *_: None)
+    print(f"generalisation: {report['ran']} rows evaluated in {report['elapsed_s']:.1f} s; wrote "
+          f"{out / 'runs.csv'}, {out / 'summary.csv'}, {out / 'figure.png'} and {out / 'claims.md'}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ def check_supported(train: TrainConfig) -> None:
                    "model_scale_log_std_init": train.model_scale_log_std_init is not None,
                    "channel_head": train.channel_head != "mlp",
                    "initial_power": train.initial_power != "mid",
-                   "curriculum_data_fraction": train.has_data_curriculum}
+                   "curriculum_data_fraction": train.has_data_curriculum,
+                   "network": train.network != "mlp", "num_users_mix": bool(train.num_users_mix)}
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
         raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
@@ -35,7 +36,7 @@ def check_supported(train: TrainConfig) -> None:
                           "native trainer or clip_vloss false, target_kl null, norm_adv true, utility_advantage "
                           "false, potential_shaping 0, normalize_obs false, squash_actions false, "
                           "squash_model_scales false, model_scale_log_std_init null, channel_head mlp, "
-                          "initial_power mid, curriculum_data_fraction 1")
+                          "initial_power mid, curriculum_data_fraction 1, network mlp, num_users_mix []")
 
 
 def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runners: int = 0,
