@@ -515,8 +515,9 @@ def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | N
 
 
 def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_config: EnvConfig) -> None:
-    """CheckpointError unless the checkpoint was made with these configs (budget changes allowed)."""
-    saved_train = dict(checkpoint["train_config"])
+    """CheckpointError unless the checkpoint was made with these configs (budget changes allowed). A
+    field the checkpoint lacks (added to TrainConfig since) counts as its default, which trains as before."""
+    saved_train = {**as_dict(TrainConfig()), **checkpoint["train_config"]}
     now_train = as_dict(train_config)
     diffs = [k for k in sorted(set(saved_train) | set(now_train))
              if k not in RESUMABLE_CHANGES and saved_train.get(k) != now_train.get(k)]
