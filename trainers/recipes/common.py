@@ -1,4 +1,4 @@
-"""What the recipes share: the native networks as plain torch modules, the data curriculum, a
+"""What the recipes share: the native networks as plain torch modules, a
 deterministic :data:`uav_marl.actions.Policy` from actors, and the command line that trains a recipe
 and evaluates it against greedy and the planner on the same episodes (:func:`uav_marl.evaluation.evaluate`)."""
 
@@ -73,17 +73,6 @@ def deterministic_policy(actors: Mapping[str, Any]) -> Policy:
     return policy
 
 
-def curriculum_schedule(train_config: TrainConfig, data_bits: float, total_steps: int) -> Callable[[int], float]:
-    """U of the training episodes after ``steps`` env steps: the native trainer's curriculum
-    (``curriculum_data_fraction`` of U, growing to U over ``curriculum_budget_fraction`` of the budget)."""
-    from trainers.loop import curriculum_data_bits
-
-    def data_bits_at(steps: int) -> float:
-        return curriculum_data_bits(train_config, data_bits, min(1.0, steps / max(total_steps, 1)))
-
-    return data_bits_at
-
-
 def recipe_train_config(seed: int, steps: int, **changes: Any) -> TrainConfig:
     """configs/train/hybrid.yaml's values (the TrainConfig defaults) with the seed and step budget."""
     return TrainConfig(seed=seed, episodes=None, steps=steps).replace(**changes)
@@ -135,5 +124,5 @@ def run_recipe(train: Callable[..., RecipeResult], argv: list[str] | None, descr
 
 
 __all__ = ["CHANNEL_AGENT", "CONTINUOUS_AGENT", "EVAL_EPISODES", "EVAL_SEED", "RecipeResult", "actor_output",
-           "curriculum_schedule", "deterministic_policy", "evaluate_result", "native_networks", "recipe_train_config",
+           "deterministic_policy", "evaluate_result", "native_networks", "recipe_train_config",
            "run_recipe"]

@@ -14,7 +14,7 @@ epochs of 4 minibatches, Adam 6e-4 annealed linearly to 0, gamma 0.99, GAE lambd
 value clipping, value loss x 0.5, gradient norm 0.5, no entropy bonus, rewards x 0.1 (skrl's
 ``rewards_shaper``); T_max ends the task (reported as terminated: the fail penalty says so, and skrl's GAE
 would otherwise bootstrap from the next episode's first observation); the data curriculum from 0.5 U to U
-over the first 20% of the budget (the env's ``set_data_bits``). The networks are the native trainer's
+over the first 20% of the budget (``uav_marl.curriculum``). The networks are the native trainer's
 (per-user channel head, power mean at P_max, eta's initial std 0.1) inside skrl's model mixins. skrl
 standardises advantages over the whole rollout (native: per minibatch) and has no separate utility
 advantage for eta (native ``utility_advantage``).
@@ -23,7 +23,6 @@ advantage for eta (native ``utility_advantage``).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -38,31 +37,33 @@ from trainers.recipes.common import (
     CHANNEL_AGENT,
     RecipeResult,
     actor_output,
-    curriculum_schedule,
     deterministic_policy,
     native_networks,
     recipe_train_config,
     run_recipe,
 )
 from uav_marl.config import EnvConfig
+from uav_marl.curriculum import CurriculumClock, DataCurriculum, DataCurriculumEnv
 from uav_marl.env import parallel_env
 from uav_marl.vector import UAVSemComVector
+
+#: Env steps per update (configs/train/hybrid.yaml: num_envs 64 x rollout_steps 32).
+BATCH_STEPS = 2048
 
 
 class BatchedSkrlEnv(MultiAgentEnvWrapper):
     """skrl's multi-agent env interface over B copies of :class:`UAVSemComVector` (autoreset inside).
 
-    ``data_bits_at(steps)``, if given, sets U of the episodes that start after ``steps`` env steps
-    (the data curriculum). With ``truncation_ends_task`` an episode cut at T_max is reported as
+    ``curriculum``, if given, is followed from the env steps of all copies together (its
+    ``budget_steps`` is the training's budget). With ``truncation_ends_task`` an episode cut at T_max is reported as
     terminated. Finished episodes' ``mission_time_s`` and ``success`` are kept in ``episodes``.
     """
 
-    def __init__(self, sim: UAVSemComVector, seed: int, data_bits_at: Callable[[int], float] | None = None,
+    def __init__(self, sim: UAVSemComVector, seed: int, curriculum: DataCurriculum | None = None,
                  truncation_ends_task: bool = True) -> None:
         super().__init__(sim)
-        self.sim, self.seed = sim, int(seed)
-        self.data_bits_at, self.truncation_ends_task = data_bits_at, truncation_ends_task
-        self.env_steps = 0
+        self.sim, self.seed, self.truncation_ends_task = sim, int(seed), truncation_ends_task
+        self.clock = CurriculumClock(curriculum, sim) if curriculum is not None else None
         self.episodes: list[tuple[float, bool]] = []
         self._spaces = {"obs": {a: sim.observation_space(a) for a in sim.agents},
                         "act": {a: sim.action_space(a) for a in sim.agents}}
@@ -81,24 +82,21 @@ class BatchedSkrlEnv(MultiAgentEnvWrapper):
         return self._tensors(observations), infos
 
     def step(self, actions: dict[str, torch.Tensor]) -> tuple[Any, ...]:
-        if self.data_bits_at is not None:
-            data_bits = self.data_bits_at(self.env_steps)
-            if data_bits != self.sim.config.data_bits:
-                self.sim.set_data_bits(data_bits)
         env_actions = {agent: action.numpy().astype(np.int64 if agent == CHANNEL_AGENT else np.float32)
                        for agent, action in actions.items()}
         observations, rewards, terminated, truncated, info = self.sim.step(env_actions)
-        self.env_steps += self.sim.num_envs
+        if self.clock is not None:
+            self.clock.advance(self.sim.num_envs)
         done = info["done"]
         self.episodes += zip(info["mission_time_s"][done].tolist(), info["success"][done].tolist(), strict=True)
         if self.truncation_ends_task:
             terminated, truncated = done, np.zeros_like(truncated)
         column = {"terminated": torch.from_numpy(terminated).unsqueeze(-1),
                   "truncated": torch.from_numpy(truncated).unsqueeze(-1)}
+        agents = self.sim.agents
         return (self._tensors(observations),
                 {a: torch.from_numpy(r.astype(np.float32)).unsqueeze(-1) for a, r in rewards.items()},
-                dict.fromkeys(self.sim.agents, column["terminated"]), dict.fromkeys(self.sim.agents, column["truncated"]),
-                {})
+                dict.fromkeys(agents, column["terminated"]), dict.fromkeys(agents, column["truncated"]), {})
 
     def state(self) -> dict[str, torch.Tensor]:
         return dict.fromkeys(self.sim.agents, torch.from_numpy(self.sim.state()))
@@ -162,27 +160,31 @@ def ippo_config(agents: list[str], num_updates: int, rollouts: int, reward_scale
             **{f"{name}_preprocessor_kwargs": dict.fromkeys(agents, {}) for name in ("observation", "state", "value")}}
 
 
-def build_env(env: str, env_config: EnvConfig, num_envs: int, seed: int,
-              data_bits_at: Callable[[int], float] | None) -> Any:
+def build_env(env: str, env_config: EnvConfig, num_envs: int, seed: int, curriculum: DataCurriculum) -> Any:
+    """The batched adapter, or one ParallelEnv (following the curriculum itself) in skrl's PettingZoo wrapper."""
     if env == "batched":
-        return BatchedSkrlEnv(UAVSemComVector(num_envs, "hybrid", env_config), seed, data_bits_at)
+        return BatchedSkrlEnv(UAVSemComVector(num_envs, "hybrid", env_config), seed, curriculum)
     if env == "per-copy":
-        return wrap_env(parallel_env("hybrid", config=env_config), wrapper="pettingzoo", verbose=False)
+        raw = DataCurriculumEnv(parallel_env("hybrid", config=env_config), curriculum)
+        return wrap_env(raw, wrapper="pettingzoo", verbose=False)
     raise ValueError(f"env: {env!r} is not allowed; expected 'batched' or 'per-copy'")
 
 
 def train(env_config: EnvConfig, steps: int, seed: int = 0, env: str = "batched", num_envs: int = 64,
-          rollouts: int = 32) -> RecipeResult:
-    """Train skrl's IPPO for ``steps`` env steps (rounded down to whole vector steps)."""
+          rollouts: int | None = None) -> RecipeResult:
+    """Train skrl's IPPO for ``steps`` env steps (rounded down to whole vector steps). ``rollouts``
+    None keeps 2048 env steps per update: 32 slots of 64 batched copies, 2048 slots of the one per-copy env."""
     from skrl.utils import set_seed
 
     torch.set_num_threads(1)
     set_seed(seed)
     train_config = recipe_train_config(seed, steps)
     copies = num_envs if env == "batched" else 1
+    rollouts = rollouts or max(1, BATCH_STEPS // copies)
     vector_steps = max(1, steps // copies)
-    wrapped = build_env(env, env_config, copies, seed,
-                        curriculum_schedule(train_config, env_config.data_bits, steps))
+    curriculum = DataCurriculum(train_config.curriculum_data_fraction, train_config.curriculum_budget_fraction,
+                                budget_steps=steps)
+    wrapped = build_env(env, env_config, copies, seed, curriculum)
     networks = native_networks(UAVSemComVector(1, "hybrid", env_config), train_config)
     models = {}
     for agent, (actor, critic) in networks.items():
@@ -213,7 +215,7 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--env", choices=("batched", "per-copy"), default="batched",
                         help="batched: UAVSemComVector in one call (default); per-copy: skrl's PettingZoo wrapper")
     parser.add_argument("--num-envs", type=int, default=64, help="copies of the batched env (default 64)")
-    parser.add_argument("--rollouts", type=int, default=32, help="slots per copy between updates (default 32)")
+    parser.add_argument("--rollouts", type=int, help="slots per copy between updates (default: 2048 / copies)")
 
 
 def main(argv: list[str] | None = None) -> int:
