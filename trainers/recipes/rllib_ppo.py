@@ -26,15 +26,17 @@ from uav_marl.config import EnvConfig
 
 
 def train(env_config: EnvConfig, steps: int, seed: int = 0, num_env_runners: int = 0,
-          out: str | None = None, resume: bool = False) -> RecipeResult:
-    """Train RLlib's PPO for ``steps`` env steps (whole updates) into ``out`` (a temporary folder if None)."""
+          out: str | None = None, resume: bool = False, num_envs: int = 64, rollout_steps: int = 32) -> RecipeResult:
+    """Train RLlib's PPO for ``steps`` env steps (whole updates of ``num_envs * rollout_steps``) into
+    ``out`` (a temporary folder if None)."""
     import ray
 
     from trainers.rllib.checkpoints import policy_from_checkpoint
     from trainers.rllib.ray_setup import init_ray, loopback_environment
     from trainers.rllib.training import train as rllib_train
 
-    train_config = recipe_train_config(seed, steps, **RLLIB_BASE_VALUES)
+    train_config = recipe_train_config(seed, steps, num_envs=num_envs, rollout_steps=rollout_steps,
+                                       **RLLIB_BASE_VALUES)
     folder = Path(out) if out else Path(tempfile.mkdtemp(prefix="rllib-recipe-"))
     loopback_environment(None)
     init_ray(None, num_cpus=num_env_runners + 1)

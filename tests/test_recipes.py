@@ -1,0 +1,121 @@
+"""Smoke tests of the library recipes (trainers/recipes): a few updates of each library's own algorithm,
+skipped when its extra is missing; and the tables of benchmarks/libraries.py on made-up records."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from trainers.recipes.common import deterministic_policy, evaluate_result, native_networks, recipe_train_config  # noqa: E402
+from uav_marl.actions import CHANNEL_AGENT, CONTINUOUS_AGENT  # noqa: E402
+from uav_marl.config import EnvConfig  # noqa: E402
+from uav_marl.vector import UAVSemComVector  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = EnvConfig(max_time_s=20.0)
+
+
+def needs(module: str):
+    return pytest.mark.skipif(importlib.util.find_spec(module) is None, reason=f"{module} is not installed")
+
+
+def probe_observations(count: int = 16) -> tuple[dict[str, np.ndarray], UAVSemComVector]:
+    sim = UAVSemComVector(count, "hybrid", CONFIG)
+    observations, _ = sim.reset(seed=123)
+    return observations, sim
+
+
+def check_trained(result, steps: int, seed: int) -> None:
+    """The recipe ran ``steps`` env steps, its policy acts inside the spaces, and its weights moved away
+    from the native initialisation that the same seed gives (the library's optimiser trained them)."""
+    assert result.env_steps == steps and result.train_wall_s > 0
+    observations, sim = probe_observations()
+    actions = result.policy(observations, sim)
+    m = CONFIG.num_channels
+    assert actions[CHANNEL_AGENT].shape == (16, CONFIG.num_users)
+    assert ((actions[CHANNEL_AGENT] >= 0) & (actions[CHANNEL_AGENT] <= m)).all()
+    assert actions[CONTINUOUS_AGENT].shape == (16, 2 * CONFIG.num_users + 2)
+    assert np.isfinite(actions[CONTINUOUS_AGENT]).all()
+    untrained = native_networks(UAVSemComVector(1, "hybrid", CONFIG), recipe_train_config(seed, steps))
+    before = deterministic_policy({a: net[0] for a, net in untrained.items()})(observations, sim)
+    assert not np.allclose(before[CONTINUOUS_AGENT], actions[CONTINUOUS_AGENT])
+
+
+@needs("skrl")
+@pytest.mark.parametrize("env", ["batched", "per-copy"])
+def test_skrl_ippo_trains_and_evaluates(env):
+    from trainers.recipes import skrl_ippo
+
+    copies, rollouts = (8, 16) if env == "batched" else (1, 32)
+    result = skrl_ippo.train(CONFIG, steps=3 * copies * rollouts, seed=1, env=env, num_envs=copies,
+                             rollouts=rollouts)
+    check_trained(result, 3 * copies * rollouts, seed=1)
+    record = evaluate_result(result, CONFIG, episodes=4)
+    report = record["evaluation"]
+    assert report["policy"]["episodes"] == 4 and "planner" in report["references"]
+    assert record["env_steps_per_s"] == pytest.approx(result.env_steps / result.train_wall_s)
+
+
+@needs("torchrl")
+def test_torchrl_ppo_trains_on_the_batched_env():
+    from trainers.recipes import torchrl_ppo
+
+    result = torchrl_ppo.train(CONFIG, steps=3 * 8 * 16, seed=2, num_envs=8, rollout_steps=16)
+    check_trained(result, 3 * 8 * 16, seed=2)
+    assert result.settings["train_success"] >= 0.0  # episodes of T_max = 20 slots finished in training
+
+
+@needs("torchrl")
+def test_torchrl_ppo_per_copy_path_runs():
+    from trainers.recipes import torchrl_ppo
+
+    result = torchrl_ppo.train(CONFIG, steps=2 * 64, seed=3, env="per-copy", num_envs=1, rollout_steps=64)
+    check_trained(result, 2 * 64, seed=3)
+
+
+@needs("ray")
+def test_rllib_recipe_trains_two_updates(tmp_path, monkeypatch):
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    from trainers.recipes import rllib_ppo
+
+    result = rllib_ppo.train(CONFIG, steps=128, seed=0, out=str(tmp_path / "run"), num_envs=4, rollout_steps=16)
+    assert result.settings["total_env_steps"] == 128 and result.env_steps == 128
+    observations, sim = probe_observations()
+    actions = result.policy(observations, sim)
+    assert ((actions[CHANNEL_AGENT] >= 0) & (actions[CHANNEL_AGENT] <= CONFIG.num_channels)).all()
+    assert np.isfinite(actions[CONTINUOUS_AGENT]).all()
+
+
+def _record(key: str, seed: int, ratio: float, success: float, rate: float, env: str = "batched", **extra):
+    planner = 33.0
+    report = {"policy": {"mission_time_s": {"mean": ratio * planner}, "success_rate": success},
+              "references": {"planner": {"mission_time_s": {"mean": planner}}}, "ratio_to_planner": ratio}
+    return {"key": key, "library": key, "seed": seed, "budget_steps": 1000, "env": env, "env_steps": 1000,
+            "env_steps_per_s": rate, "evaluation": None if "speed_pair" in extra else report, **extra}
+
+
+def test_library_tables_report_medians_and_the_worst_seed():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import libraries
+    finally:
+        sys.path.pop(0)
+    records = [_record("skrl", s, r, ok, rate) for s, r, ok, rate in
+               [(0, 1.05, 1.0, 900.0), (1, 1.10, 0.97, 1000.0), (2, 1.30, 1.0, 1100.0)]]
+    records.append(_record("native", 0, 1.02, 1.0, 5000.0))
+    records += [_record("skrl", 0, 0, 0, rate, env=env, speed_pair="p-skrl") for env, rate in
+                (("batched", 1500.0), ("per-copy", 100.0))]
+    table = libraries.learning_table(records)
+    assert table[2].startswith("| native | 1 |")  # native first, then the recipes in LIBRARIES order
+    skrl_row = table[3].split(" | ")
+    assert skrl_row[1] == "3" and skrl_row[3] == "1000"  # seeds, median env-steps/s
+    assert skrl_row[5].startswith("1.100 (1.150 ± ")  # median ratio, then mean and CI over seeds
+    assert skrl_row[6] == "97%"  # the worst seed's success
+    speed = libraries.speed_table(records)
+    assert speed[2] == "| skrl | 1000 | 1500 | 100 | 15.0x |"
