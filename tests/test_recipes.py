@@ -79,6 +79,19 @@ def test_torchrl_ppo_per_copy_path_runs():
     check_trained(result, 2 * 64, seed=3)
 
 
+@needs("stable_baselines3")
+def test_sb3_ppo_trains_on_the_centralised_vec_env():
+    from trainers.recipes import sb3_ppo
+
+    result = sb3_ppo.train(CONFIG, steps=3 * 8 * 16, seed=0, num_envs=8, n_steps=16)
+    assert result.env_steps == 3 * 8 * 16
+    observations, sim = probe_observations()
+    actions = result.policy(observations, sim)
+    assert ((actions[CHANNEL_AGENT] >= 0) & (actions[CHANNEL_AGENT] <= CONFIG.num_channels)).all()
+    assert actions[CONTINUOUS_AGENT].shape == (16, 2 * CONFIG.num_users + 2)
+    assert result.settings["train_mission_time_s"] <= CONFIG.max_time_s  # finished episodes reached the recipe
+
+
 @needs("ray")
 def test_rllib_recipe_trains_two_updates(tmp_path, monkeypatch):
     monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
