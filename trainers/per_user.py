@@ -37,8 +37,9 @@ from torch.nn import functional as F
 
 from trainers.config import LOG_STD_HIGH, LOG_STD_LOW, TrainConfig
 from trainers.ppo import PAIR_FEATURES, CategoricalDist, DiagGaussianDist, initial_log_std, layer_init, mlp
+from uav_marl.actions import CHANNEL_AGENT, POWER_AGENT
 from uav_marl.config import ConfigError, EnvConfig
-from uav_marl.vector import CHANNEL_AGENT, POWER_AGENT, continuous_has_power
+from uav_marl.layout import PowerSource, layout_named
 
 #: TrainConfig options the per-user networks do not offer (they need a fixed action size).
 UNSUPPORTED = {"normalize_obs": "its running statistics have one entry per observation entry",
@@ -139,7 +140,7 @@ def output_kinds(agent: str, layout: str) -> tuple[int, int]:
     by block ([eta_1..eta_N, P_1..P_N] in 'hybrid'), then the global ones (the UAV move)."""
     if agent == POWER_AGENT:
         return 1, 0
-    return (2 if continuous_has_power(layout) else 1), 2
+    return (2 if layout_named(layout).power_source == PowerSource.CONTINUOUS_ACTION else 1), 2
 
 
 class PerUserActor(nn.Module):
