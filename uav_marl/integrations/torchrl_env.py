@@ -136,8 +136,8 @@ class UAVSemComTorchRLEnv(EnvBase):
             for agent, obs in fresh.items():
                 self._observations[agent][rows] = obs
         b = self.core.num_envs
-        no = np.zeros(b, dtype=bool)
-        return self._output(self._observations, None, no, no, np.zeros(b, np.float32), no)
+        return self._output(self._observations, None, np.zeros(b, bool), np.zeros(b, bool), np.zeros(b, np.float32),
+                            np.zeros(b, bool))
 
     def _reset_mask(self, tensordict: TensorDictBase | None) -> np.ndarray | None:
         """The copies to reset: any of the ``_reset`` entries (root or per group), None for all."""
@@ -157,22 +157,22 @@ class UAVSemComTorchRLEnv(EnvBase):
         self._observations = obs
         if self.clock is not None:
             self.clock.advance(self.core.num_envs)
-        return self._output(obs, rewards, terminated, truncated, info["mission_time_s"], terminated)
+        return self._output(obs, rewards, terminated, truncated, info["mission_time_s"], terminated.copy())
 
     def _output(self, obs: dict[str, np.ndarray], rewards: dict[str, np.ndarray] | None, terminated: np.ndarray,
                 truncated: np.ndarray, mission_time_s: np.ndarray, success: np.ndarray) -> TensorDictBase:
         b = self.core.num_envs
-        flags = {"terminated": torch.as_tensor(terminated).reshape(b, 1),
-                 "truncated": torch.as_tensor(truncated).reshape(b, 1)}
+        flags = {"terminated": torch.from_numpy(terminated).reshape(b, 1),
+                 "truncated": torch.from_numpy(truncated).reshape(b, 1)}
         flags["done"] = flags["terminated"] | flags["truncated"]
+        group_flags = {key: value.unsqueeze(1) for key, value in flags.items()}
         out: dict[str, Any] = dict(flags)
         for agent in self.agents:
-            group = {"observation": torch.as_tensor(obs[agent]).unsqueeze(1)}
+            group = {"observation": torch.from_numpy(obs[agent]).unsqueeze(1), **group_flags}
             if rewards is not None:
-                group["reward"] = torch.as_tensor(rewards[agent], dtype=torch.float32).reshape(b, 1, 1)
-            group.update({key: value.unsqueeze(1) for key, value in flags.items()})
+                group["reward"] = torch.from_numpy(rewards[agent].astype(np.float32)).reshape(b, 1, 1)
             out[agent] = TensorDict(group, batch_size=(b, 1), device=self.device)
-        out["state"] = torch.as_tensor(self.core.state())
-        out["mission_time_s"] = torch.as_tensor(mission_time_s, dtype=torch.float32).reshape(b, 1)
-        out["success"] = torch.as_tensor(success).reshape(b, 1)
+        out["state"] = torch.from_numpy(self.core.state())
+        out["mission_time_s"] = torch.from_numpy(mission_time_s.astype(np.float32)).reshape(b, 1)
+        out["success"] = torch.from_numpy(success).reshape(b, 1)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
