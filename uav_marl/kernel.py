@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections import namedtuple
 
 import numba
 import numba.typed
@@ -36,12 +37,24 @@ from uav_marl import physics
 from uav_marl.config import EnvConfig
 from uav_marl.layout import PowerSource
 
-# Positions in the parameter vector the kernels read (one float64 array: one argument to pass).
-(ETA_MIN, ETA_SPAN, MAX_POWER_W, MAX_MOVE_M, AREA_SIZE_M, TWO_OVER_AREA, HEIGHT_SQ_M2, REF_GAIN,
- NEG_HALF_PATH_LOSS_EXPONENT, INV_NOISE_POWER, CNR_DB_AT_1M, BANDWIDTH_HZ, SLOT_S, DATA_BITS, INV_DATA_BITS,
- W1, W2, W3, W4, ENERGY_AT_FULL_SCALE_J, QUALITY_WEIGHT, ENERGY_WEIGHT, TIME_REWARD, FAIL_PENALTY, OUT_OF_AREA_PENALTY,
- MAX_STEPS, PER_BIT_UTILITY, POWER_SOURCE, CNR_OBS_SCALE, CNR_OBS_OFFSET, OBSERVES_POSITIONS,
- OBSERVES_TIME, NUM_PARAMS) = range(33)
+# The kernels' parameters, one record (a structured array of one element: numba types it once and
+# it is one argument). Floats unless noted; what each is, in kernel_params.
+PARAMS_DTYPE = np.dtype(
+    [(name, np.float64) for name in (
+        "eta_min", "eta_span", "max_power_w", "max_move_m", "area_size_m", "two_over_area", "height_sq_m2",
+        "ref_gain", "neg_half_path_loss_exponent", "inv_noise_power", "cnr_db_at_1m", "bandwidth_hz", "slot_s",
+        "data_bits", "inv_data_bits", "quality_w1", "quality_w2", "quality_w3", "quality_w4",
+        "energy_at_full_scale_j", "quality_weight", "energy_weight", "time_reward", "fail_penalty",
+        "out_of_area_penalty", "max_steps", "cnr_obs_scale", "cnr_obs_offset")]
+    + [("power_source", np.int64)]
+    + [(name, np.bool_) for name in ("per_bit_utility", "observes_positions", "observes_time")])
+
+# What one step returns: per-user (B, N) arrays, then the new UAV position (B, 2), the (B,) episode
+# flags and rewards, the next slot's CNR (B, N, M) and the float32 observations (B, obs).
+StepOutputs = namedtuple("StepOutputs", [
+    "channel", "power_w", "eta", "rate_bps", "delivered_bits", "remaining_bits", "quality", "energy_j",
+    "user_utility", "utility_weight", "uav_xy_m", "out_of_area", "terminated", "truncated", "channel_reward",
+    "continuous_reward", "cnr", "obs_channel", "obs_continuous"])
 INV_LN2 = 1.0 / math.log(2.0)
 INV_LN10 = 1.0 / math.log(10.0)
 # Copies whose fading slot observe_copies asks the memory for ahead of use: the slots of 1024 copies
@@ -74,40 +87,28 @@ def _compiled_inline(function):
 
 def kernel_params(config: EnvConfig, power_source: PowerSource, cnr_obs_scale: float,
                   cnr_obs_offset: float) -> np.ndarray:
-    """The kernels' float64 parameter vector, each constant computed as the numpy reference computes it."""
+    """The kernels' parameter record (PARAMS_DTYPE), each constant computed as the numpy reference
+    computes it. cnr_obs_scale, cnr_obs_offset: the observed CNR is scale * 10 log10(Gamma) + offset."""
     cfg = config
-    params = np.zeros(NUM_PARAMS)
-    params[ETA_MIN] = cfg.eta_min
-    params[ETA_SPAN] = 1.0 - cfg.eta_min
-    params[MAX_POWER_W] = cfg.max_power_w
-    params[MAX_MOVE_M] = cfg.max_move_m
-    params[AREA_SIZE_M] = cfg.area_size_m
-    params[TWO_OVER_AREA] = 2.0 / cfg.area_size_m
-    params[HEIGHT_SQ_M2] = float(cfg.uav_height_m) ** 2
-    params[REF_GAIN] = cfg.ref_gain
-    params[NEG_HALF_PATH_LOSS_EXPONENT] = -0.5 * float(cfg.path_loss_exponent)
-    params[INV_NOISE_POWER] = 1.0 / cfg.noise_power_w
-    params[CNR_DB_AT_1M] = 10.0 * math.log10(cfg.ref_gain / cfg.noise_power_w)
-    params[BANDWIDTH_HZ] = cfg.bandwidth_hz
-    params[SLOT_S] = cfg.slot_s
-    params[DATA_BITS] = cfg.data_bits
-    params[INV_DATA_BITS] = 1.0 / cfg.data_bits
-    params[W1:W4 + 1] = cfg.quality_weights
-    # eq. (12) is E(eta) = E(1) eta^2.
-    params[ENERGY_AT_FULL_SCALE_J] = physics.computation_energy_j(1.0, *cfg.energy_args)
-    params[QUALITY_WEIGHT] = cfg.quality_weight
-    params[ENERGY_WEIGHT] = 1.0 - cfg.quality_weight
-    params[TIME_REWARD] = -cfg.time_penalty_per_s * cfg.slot_s
-    params[FAIL_PENALTY] = cfg.fail_penalty
-    params[OUT_OF_AREA_PENALTY] = cfg.out_of_area_penalty
-    params[MAX_STEPS] = cfg.max_steps
-    params[PER_BIT_UTILITY] = cfg.utility_reward == "per_bit"
-    params[POWER_SOURCE] = power_source
-    params[CNR_OBS_SCALE] = cnr_obs_scale
-    params[CNR_OBS_OFFSET] = cnr_obs_offset
-    params[OBSERVES_POSITIONS] = cfg.observes_positions
-    params[OBSERVES_TIME] = cfg.observe_time
-    return params
+    w1, w2, w3, w4 = cfg.quality_weights
+    values = {
+        "eta_min": cfg.eta_min, "eta_span": 1.0 - cfg.eta_min, "max_power_w": cfg.max_power_w,
+        "max_move_m": cfg.max_move_m, "area_size_m": cfg.area_size_m, "two_over_area": 2.0 / cfg.area_size_m,
+        "height_sq_m2": float(cfg.uav_height_m) ** 2, "ref_gain": cfg.ref_gain,
+        "neg_half_path_loss_exponent": -0.5 * float(cfg.path_loss_exponent),
+        "inv_noise_power": 1.0 / cfg.noise_power_w, "cnr_db_at_1m": 10.0 * math.log10(cfg.ref_gain / cfg.noise_power_w),
+        "bandwidth_hz": cfg.bandwidth_hz, "slot_s": cfg.slot_s, "data_bits": cfg.data_bits,
+        "inv_data_bits": 1.0 / cfg.data_bits, "quality_w1": w1, "quality_w2": w2, "quality_w3": w3, "quality_w4": w4,
+        # eq. (12) is E(eta) = E(1) eta^2.
+        "energy_at_full_scale_j": physics.computation_energy_j(1.0, *cfg.energy_args),
+        "quality_weight": cfg.quality_weight, "energy_weight": 1.0 - cfg.quality_weight,
+        "time_reward": -cfg.time_penalty_per_s * cfg.slot_s, "fail_penalty": cfg.fail_penalty,
+        "out_of_area_penalty": cfg.out_of_area_penalty, "max_steps": cfg.max_steps,
+        "cnr_obs_scale": cnr_obs_scale, "cnr_obs_offset": cnr_obs_offset, "power_source": int(power_source),
+        "per_bit_utility": cfg.utility_reward == "per_bit", "observes_positions": cfg.observes_positions,
+        "observes_time": cfg.observe_time,
+    }
+    return np.array([tuple(values[name] for name in PARAMS_DTYPE.names)], PARAMS_DTYPE)
 
 
 @_compiled_inline
@@ -283,12 +284,13 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
     """
     num_users, num_channels = cnr.shape[1], cnr.shape[2]
     # Parameters in locals: read through params, each would be loaded again after every store to an
-    # output array (which the compiler cannot prove does not alias params); about 4% of the kernel.
-    data_bits, height_sq_m2, ref_gain = params[DATA_BITS], params[HEIGHT_SQ_M2], params[REF_GAIN]
-    neg_half_path_loss_exponent, inv_noise_power = params[NEG_HALF_PATH_LOSS_EXPONENT], params[INV_NOISE_POWER]
-    cnr_db_at_1m, cnr_obs_scale, cnr_obs_offset = params[CNR_DB_AT_1M], params[CNR_OBS_SCALE], params[CNR_OBS_OFFSET]
-    max_steps, two_over_area = params[MAX_STEPS], params[TWO_OVER_AREA]
-    observes_time, observes_positions = params[OBSERVES_TIME], params[OBSERVES_POSITIONS]
+    # output array (which the compiler cannot prove does not alias params).
+    p = params[0]
+    data_bits, height_sq_m2, ref_gain = p.data_bits, p.height_sq_m2, p.ref_gain
+    neg_half_path_loss_exponent, inv_noise_power = p.neg_half_path_loss_exponent, p.inv_noise_power
+    cnr_db_at_1m, cnr_obs_scale, cnr_obs_offset = p.cnr_db_at_1m, p.cnr_obs_scale, p.cnr_obs_offset
+    max_steps, two_over_area = p.max_steps, p.two_over_area
+    observes_time, observes_positions = p.observes_time, p.observes_positions
     slot_bytes = num_users * num_channels * fading.itemsize
     block_bytes = fading.shape[1] * slot_bytes
     gains_address, decibels_address = fading.ctypes.data, fading_db.ctypes.data
@@ -351,40 +353,46 @@ def actions_valid(channel_action, continuous_action, power_action, num_channels)
 
 @_compiled
 def _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size):
-    """The arrays step_copies returns, allocated (used_channel zeroed: unscheduled unless set)."""
+    """The StepOutputs that step_copies returns, allocated (channel zeroed: unscheduled unless set)."""
     shape = (num_copies, num_users)
-    return (np.zeros(shape, np.int64), np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape),
-            np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape),
-            np.empty((num_copies, 2)), np.zeros(num_copies, np.bool_), np.zeros(num_copies, np.bool_),
-            np.zeros(num_copies, np.bool_), np.empty(num_copies), np.empty(num_copies), np.empty_like(cnr),
-            np.empty((num_copies, obs_channel_size), np.float32),
-            np.empty((num_copies, obs_continuous_size), np.float32))
+    return StepOutputs(
+        channel=np.zeros(shape, np.int64), power_w=np.empty(shape), eta=np.empty(shape), rate_bps=np.empty(shape),
+        delivered_bits=np.empty(shape), remaining_bits=np.empty(shape), quality=np.empty(shape),
+        energy_j=np.empty(shape), user_utility=np.empty(shape), utility_weight=np.empty(shape),
+        uav_xy_m=np.empty((num_copies, 2)), out_of_area=np.zeros(num_copies, np.bool_),
+        terminated=np.zeros(num_copies, np.bool_), truncated=np.zeros(num_copies, np.bool_),
+        channel_reward=np.empty(num_copies), continuous_reward=np.empty(num_copies), cnr=np.empty_like(cnr),
+        obs_channel=np.empty((num_copies, obs_channel_size), np.float32),
+        obs_continuous=np.empty((num_copies, obs_continuous_size), np.float32))
 
 
 @_compiled
 def _step_copy_range(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
                      remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs, received, sinr):
-    """Copies first..end-1 of step_copies, written into ``outputs`` (a _step_outputs tuple); received
+    """Copies first..end-1 of step_copies, written into ``outputs`` (a StepOutputs); received
     and sinr: (B, N) scratch, rows first..end-1 used. Every copy is computed alone, so splitting the
     copies into ranges changes no number. Each part is a loop over the range, and the helpers are
     called once per range, not per copy: a call updates the reference count of each array it is
     passed with atomic instructions, which took a quarter of the step's time when the helpers were
     called per copy."""
-    (used_channel, power_w, eta, rate_bps, delivered_bits, remaining_after, quality, energy_j, user_utility,
-     utility_weight, uav_after, out_of_area, terminated, truncated, channel_reward, continuous_reward, next_cnr,
-     obs_channel, obs_continuous) = outputs
+    used_channel, power_w, eta, rate_bps = outputs.channel, outputs.power_w, outputs.eta, outputs.rate_bps
+    delivered_bits, remaining_after, quality = outputs.delivered_bits, outputs.remaining_bits, outputs.quality
+    energy_j, user_utility, utility_weight = outputs.energy_j, outputs.user_utility, outputs.utility_weight
+    uav_after, out_of_area = outputs.uav_xy_m, outputs.out_of_area
+    terminated, truncated = outputs.terminated, outputs.truncated
+    channel_reward, continuous_reward = outputs.channel_reward, outputs.continuous_reward
     num_users = channel_action.shape[1]
     num_channels = cnr.shape[2]
-    power_source = int(params[POWER_SOURCE])
     # Parameters in locals, as in observe_copies.
-    eta_min, eta_span, max_power_w = params[ETA_MIN], params[ETA_SPAN], params[MAX_POWER_W]
-    bandwidth_hz, slot_s, inv_data_bits = params[BANDWIDTH_HZ], params[SLOT_S], params[INV_DATA_BITS]
-    w1, w2, w3, w4 = params[W1], params[W2], params[W3], params[W4]
-    energy_at_full_scale_j, per_bit_utility = params[ENERGY_AT_FULL_SCALE_J], params[PER_BIT_UTILITY]
-    quality_weight, energy_weight = params[QUALITY_WEIGHT], params[ENERGY_WEIGHT]
-    max_move_m, area_size_m, max_steps = params[MAX_MOVE_M], params[AREA_SIZE_M], params[MAX_STEPS]
-    time_reward, fail_penalty = params[TIME_REWARD], params[FAIL_PENALTY]
-    out_of_area_penalty = params[OUT_OF_AREA_PENALTY]
+    p = params[0]
+    power_source = p.power_source
+    eta_min, eta_span, max_power_w = p.eta_min, p.eta_span, p.max_power_w
+    bandwidth_hz, slot_s, inv_data_bits = p.bandwidth_hz, p.slot_s, p.inv_data_bits
+    w1, w2, w3, w4 = p.quality_w1, p.quality_w2, p.quality_w3, p.quality_w4
+    energy_at_full_scale_j, per_bit_utility = p.energy_at_full_scale_j, p.per_bit_utility
+    quality_weight, energy_weight = p.quality_weight, p.energy_weight
+    max_move_m, area_size_m, max_steps = p.max_move_m, p.area_size_m, p.max_steps
+    time_reward, fail_penalty, out_of_area_penalty = p.time_reward, p.fail_penalty, p.out_of_area_penalty
     for b in range(first, end):
         # Action mapping (decode_actions): [-1, 1] -> eta in [eta_min, 1], p in [0, P_max], move in m.
         for n in range(num_users):
@@ -435,7 +443,7 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
         channel_reward[b] = time_reward + utility + fail_penalty * truncated[b]
         continuous_reward[b] = channel_reward[b] + out_of_area_penalty * leaves
     observe_copies(np.arange(first, end), fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after,
-                   step_count, params, next_cnr, obs_channel, obs_continuous)
+                   step_count, params, outputs.cnr, outputs.obs_channel, outputs.obs_continuous)
 
 
 @_compiled
@@ -454,11 +462,12 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
         params: kernel_params(...). obs_*_size: observation lengths.
 
     Returns:
-        Per-user (B, N) arrays: channel used, power W, eta, rate bit/s, delivered bits, remaining
-        bits, quality, energy J, utility lambda Q - (1 - lambda) E and its weight in r_u (delivered / U
-        with per_bit, 1 with per_slot); the new UAV position (B, 2) m; (B,) out_of_area, terminated,
-        truncated; (B,) rewards of the channel and of the continuous agent; the next slot's CNR
-        (B, N, M); float32 observations of the channel and of the continuous agent.
+        A StepOutputs of new arrays. Per user (B, N): the channel used, power W, eta, rate bit/s,
+        delivered bits, remaining bits, quality, energy J, utility lambda Q - (1 - lambda) E and its
+        weight in r_u (delivered / U with per_bit, 1 with per_slot); the new UAV position (B, 2) m;
+        (B,) out_of_area, terminated, truncated; (B,) rewards of the channel and of the continuous
+        agent; the next slot's CNR (B, N, M); float32 observations of the channel and of the
+        continuous agent.
     """
     num_copies, num_users = channel_action.shape
     outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)

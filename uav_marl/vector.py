@@ -450,17 +450,18 @@ class UAVSemComVector:
             raise ValueError(f"actions: expected a mapping of agent name to action, got {type(actions).__name__}")
         slot_cnr = self.cnr
         advance = self._advance_compiled if self.engine == "kernel" else self._advance_reference
-        (channel, power_w, eta, rate, delivered, remaining, quality, energy, user_utility, utility_weight, uav_xy_m,
-         out_of_area, terminated, truncated, channel_reward, continuous_reward), observations = advance(actions)
-        rewards = {CHANNEL_AGENT: channel_reward, CONTINUOUS_AGENT: continuous_reward}
+        out = advance(actions)
+        observations = self._observation_dict(out.obs_channel, out.obs_continuous)
+        rewards = {CHANNEL_AGENT: out.channel_reward, CONTINUOUS_AGENT: out.continuous_reward}
         if self.layout_spec.has_power_agent:
-            rewards[POWER_AGENT] = channel_reward
+            rewards[POWER_AGENT] = out.channel_reward
+        terminated, truncated = out.terminated, out.truncated
         done = terminated | truncated
         info: dict[str, Any] = {
-            "rate_bps": rate, "delivered_bits": delivered, "remaining_bits": remaining,
-            "cnr": slot_cnr, "channel": channel, "power_w": power_w, "eta": eta,
-            "uav_xy_m": uav_xy_m, "quality": quality, "energy_j": energy,
-            "user_utility": user_utility, "utility_weight": utility_weight, "out_of_area": out_of_area,
+            "rate_bps": out.rate_bps, "delivered_bits": out.delivered_bits, "remaining_bits": out.remaining_bits,
+            "cnr": slot_cnr, "channel": out.channel, "power_w": out.power_w, "eta": out.eta,
+            "uav_xy_m": out.uav_xy_m, "quality": out.quality, "energy_j": out.energy_j,
+            "user_utility": out.user_utility, "utility_weight": out.utility_weight, "out_of_area": out.out_of_area,
             "mission_time_s": self.step_count * self.config.slot_s,
             "success": terminated, "done": done,
         }
@@ -472,8 +473,8 @@ class UAVSemComVector:
         self.last_info = info
         return observations, rewards, terminated, truncated, info
 
-    def _advance_compiled(self, actions: Mapping[str, Any]) -> tuple[tuple[np.ndarray, ...], dict[str, np.ndarray]]:
-        """One slot with kernel.step_copies; returns what _advance_reference returns."""
+    def _advance_compiled(self, actions: Mapping[str, Any]) -> kernel.StepOutputs:
+        """One slot with kernel.step_copies: updates the state and returns the slot's outputs."""
         if actions.keys() != self._agent_names:
             self._raise_action_error(actions)
         channel = self._batched(CHANNEL_AGENT, actions[CHANNEL_AGENT], self._act_spaces[CHANNEL_AGENT].shape)
@@ -499,8 +500,8 @@ class UAVSemComVector:
             out = kernel.step_copies_threaded(self.num_threads, *state)
         else:
             out = kernel.step_copies(*state)
-        self.remaining_bits, self.uav_xy_m, self.cnr = out[5], out[10], out[16]
-        return out[:16], self._observation_dict(out[17], out[18])
+        self.remaining_bits, self.uav_xy_m, self.cnr = out.remaining_bits, out.uav_xy_m, out.cnr
+        return out
 
     @staticmethod
     def _kernel_input(arr: np.ndarray, dtype: type) -> np.ndarray:
@@ -514,11 +515,9 @@ class UAVSemComVector:
         self.decode_actions(actions)
         raise AssertionError("the compiled step refused actions that decode_actions accepts")
 
-    def _advance_reference(self, actions: Mapping[str, Any]) -> tuple[tuple[np.ndarray, ...], dict[str, np.ndarray]]:
+    def _advance_reference(self, actions: Mapping[str, Any]) -> kernel.StepOutputs:
         """One slot with the numpy functions of uav_marl.physics: updates the state and returns the
-        slot's (channel used, power, eta, rate, delivered, remaining, quality, energy, user utility,
-        utility weight, UAV position, out_of_area, terminated, truncated, channel reward, continuous
-        reward) and the observations."""
+        slot's outputs, as kernel.step_copies does."""
         cfg = self.config
         decoded = self.decode_actions(actions)
         remaining = self.remaining_bits
@@ -547,9 +546,13 @@ class UAVSemComVector:
         continuous_reward = channel_reward + cfg.out_of_area_penalty * out_of_area
         self._refill_fading(self._all)
         self._draw_cnr(self._all)
-        return ((channel, decoded["power_w"], eta, rate, delivered, remaining, quality, energy, per_user_utility,
-                 utility_weight, self.uav_xy_m, out_of_area, terminated, truncated, channel_reward, continuous_reward),
-                self._observations())
+        obs_channel, obs_continuous = self._observation_arrays()
+        return kernel.StepOutputs(
+            channel=channel, power_w=decoded["power_w"], eta=eta, rate_bps=rate, delivered_bits=delivered,
+            remaining_bits=remaining, quality=quality, energy_j=energy, user_utility=per_user_utility,
+            utility_weight=utility_weight, uav_xy_m=self.uav_xy_m, out_of_area=out_of_area, terminated=terminated,
+            truncated=truncated, channel_reward=channel_reward, continuous_reward=continuous_reward, cnr=self.cnr,
+            obs_channel=obs_channel, obs_continuous=obs_continuous)
 
     # Observations ------------------------------------------------------------------------------
     def _features(self) -> tuple[np.ndarray, ...]:
@@ -564,6 +567,10 @@ class UAVSemComVector:
         return residual, cnr_obs, uav, users, time
 
     def _observations(self) -> dict[str, np.ndarray]:
+        return self._observation_dict(*self._observation_arrays())
+
+    def _observation_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The float32 observations of the channel agent and of the continuous agent, from the state."""
         cfg = self.config
         residual, cnr_obs, uav, users, time = self._features()
         channel_parts = [residual, cnr_obs]
@@ -573,8 +580,8 @@ class UAVSemComVector:
         if cfg.observe_time:
             channel_parts.append(time)
             cont_parts.append(time)
-        return self._observation_dict(np.concatenate(channel_parts, axis=-1).astype(np.float32),
-                                      np.concatenate(cont_parts, axis=-1).astype(np.float32))
+        return (np.concatenate(channel_parts, axis=-1).astype(np.float32),
+                np.concatenate(cont_parts, axis=-1).astype(np.float32))
 
     def _observation_dict(self, channel: np.ndarray, continuous: np.ndarray) -> dict[str, np.ndarray]:
         obs = {CHANNEL_AGENT: channel, CONTINUOUS_AGENT: continuous}
