@@ -486,9 +486,22 @@ def step_copies_threaded(num_ranges, channel_action, continuous_action, power_ac
     computed alone."""
     num_copies, num_users = channel_action.shape
     outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
+    output_arrays = outputs[:]
     received, sinr = np.empty(channel_action.shape), np.empty(channel_action.shape)  # shared: rows per range
     for part in numba.prange(num_ranges):
-        _step_copy_range(part * num_copies // num_ranges, (part + 1) * num_copies // num_ranges, channel_action,
-                         continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits, step_count,
-                         fading, fading_db, fading_pos, params, outputs, received, sinr)
+        _step_copy_range_of_arrays(part * num_copies // num_ranges, (part + 1) * num_copies // num_ranges,
+                                   channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                                   remaining_bits, step_count, fading, fading_db, fading_pos, params, output_arrays,
+                                   received, sinr)
     return outputs
+
+
+@_compiled
+def _step_copy_range_of_arrays(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                               remaining_bits, step_count, fading, fading_db, fading_pos, params, output_arrays,
+                               received, sinr):
+    """_step_copy_range with the outputs as the plain tuple of a StepOutputs' arrays: numba's
+    threaded loops do not take a namedtuple (the code it generates for them does not see its class)."""
+    _step_copy_range(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                     remaining_bits, step_count, fading, fading_db, fading_pos, params, StepOutputs(*output_arrays),
+                     received, sinr)
