@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from gymnasium.wrappers.vector import RecordEpisodeStatistics
 
 from uav_marl.gym_vector import CentralisedVectorEnv
 from uav_marl.gym_view import CentralisedEnv
@@ -81,6 +82,11 @@ def test_final_info_holds_the_episode_result():
     np.testing.assert_array_equal(infos["final_info"]["success"], [False, False])
     assert infos["_final_obs"].all() and "remaining_bits" not in infos  # every copy was reset
     assert obs[0][0] == pytest.approx(1.0)  # the new episode: U_res / U = 1
+    recorded = RecordEpisodeStatistics(CentralisedVectorEnv(2, "hybrid", max_time_s=3.0))
+    recorded.reset(seed=0)
+    for _ in range(3):
+        *_, infos = recorded.step(zeros)
+    np.testing.assert_array_equal(infos["episode"]["l"], [3, 3])  # Gymnasium's wrapper reads the same-step ends
 
 
 def test_vector_api_conventions():
