@@ -116,3 +116,32 @@ def test_a_mix_needs_a_per_user_network():
         TrainConfig(num_users_mix=(4, 8))
     with pytest.raises(ConfigError, match="normalize_obs: true is not offered with network 'deepsets'"):
         train(TrainConfig(**{**MIX, "normalize_obs": True}), MIX_ENV)
+
+
+def test_generalisation_experiment_evaluates_where_each_learner_can_act_and_resumes(tmp_path):
+    from trainers.experiments.cli import main as experiment_main
+
+    spec = tmp_path / "generalisation.yaml"
+    spec.write_text("""seeds: 1
+train_episodes: 2
+eval_episodes: 2
+eval_num_users: [3, 4]
+env: {randomize_users: true, ref_gain_db: -30.0, max_time_s: 10.0}
+train: {num_envs: 2, rollout_steps: 4, num_minibatches: 2, update_epochs: 1, hidden_sizes: [8]}
+learners:
+  mlp_n4: {num_users: 4}
+  sets_mix: {train: {network: deepsets, num_users_mix: [3, 5]}}
+""")
+    args = ["generalisation", "--config", str(spec), "--out", str(tmp_path), "--no-progress"]
+    assert experiment_main(args) == 0
+    out = tmp_path / "generalisation"
+    rows = [line.split(",")[:3] for line in (out / "runs.csv").read_text().splitlines()[1:]]
+    assert rows == [["mlp_n4", "0", "4"], ["sets_mix", "0", "3"], ["sets_mix", "0", "4"]]
+    claims = (out / "claims.md").read_text()
+    assert "| sets_mix | 3 5 | 4 | 1 |" in claims and "<= 1.10, 100%" in claims and "<= 1.06, 100%" in claims
+    assert (out / "figure.png").stat().st_size > 0 and (out / "summary.csv").is_file()
+    before = (out / "runs.csv").read_text()
+    assert experiment_main(args) == 0
+    assert (out / "runs.csv").read_text() == before  # nothing left to evaluate
+    spec.write_text(spec.read_text() + "  typo: {numusers: 3}\n")
+    assert experiment_main(args) == 2
