@@ -317,10 +317,10 @@ def _close(a, b) -> bool:
 def test_evaluate_checks_its_output_paths_before_loading_or_evaluating(flags, message, tmp_path, capsys):
     (tmp_path / "file.txt").write_text("not a folder")
     flags = [flag.format(tmp=tmp_path) for flag in flags]
-    with pytest.raises(SystemExit) as exit_info:  # the run directory does not exist: it is never opened
-        cli_main(["evaluate", str(tmp_path / "no-such-run"), *flags])
-    assert exit_info.value.code == 2
-    assert message.format(tmp=tmp_path) in capsys.readouterr().err
+    # The run directory does not exist: it is never opened. The message comes alone, without the usage text.
+    assert cli_main(["evaluate", str(tmp_path / "no-such-run"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("uav-marl evaluate: ") and err.count("\n") == 1 and message.format(tmp=tmp_path) in err
 
 
 # Bad calls to the env get its usual clear errors ---------------------------------------------------

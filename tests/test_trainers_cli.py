@@ -178,10 +178,9 @@ def test_evaluate_does_not_overwrite_an_earlier_evaluation(tmp_path, capsys):
     first = report.read_text()
     assert json.loads(first)["episodes"] == 2
     capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_info:
-        uav_main(["evaluate", str(tmp_path), "--episodes", "3"])
-    assert exit_info.value.code == 2
-    assert "evaluation.json exists" in capsys.readouterr().err
+    assert uav_main(["evaluate", str(tmp_path), "--episodes", "3"]) == 2
+    assert capsys.readouterr().err == (f"uav-marl evaluate: {report} exists (an earlier evaluation); pass "
+                                       f"--overwrite to replace it or --output FILE.json\n")  # no usage text
     assert report.read_text() == first
     assert uav_main(["evaluate", str(tmp_path), "--episodes", "3", "--overwrite", "--json"]) == 0
     assert json.loads(report.read_text())["episodes"] == 3

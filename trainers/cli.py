@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import difflib
 import importlib.util
+import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -28,9 +29,9 @@ from trainers.config import (
     load_train_yaml,
 )
 from trainers.rllib.checkpoints import is_checkpoint, read_checkpoint_meta
-from trainers.rundir import LOCK_NAME, DirectoryInUse, hold_directory, in_use_message, lock_holder
+from trainers.rundir import LOCK_NAME, DirectoryInUse, directory_problem, hold_directory, in_use_message, lock_holder
 from uav_marl import __version__
-from uav_marl.cli import baseline_main
+from uav_marl.cli import CommandError, CommandParser, baseline_main
 from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml
 from uav_marl.vector import LAYOUTS
 
@@ -48,7 +49,7 @@ CONFIG_FLAGS = (("agents", "--agents"), ("power", "--power"), ("layout", "--layo
 
 def train_parser() -> argparse.ArgumentParser:
     """The flags of ``uav-marl train``, for both backends (the RLlib-only ones in their own group)."""
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="uav-marl train",
         description="Train one PPO learner per agent in a shared rollout loop (Sec. IV of the paper), natively "
                     "or with Ray RLlib (--backend rllib). Hyperparameters: TrainConfig "
@@ -230,6 +231,10 @@ def train_main(argv: Sequence[str]) -> int:
         train_config, env_config = configs_from_args(args, parser)
         out = Path(args.out) if args.out else default_run_dir(args.backend, train_config)
         check_new_run_dir(args, parser, out)
+    problem = directory_problem(out)
+    if problem:
+        raise CommandError(f"--out: {out} {problem}")
+    announce_start(out, args.backend, args.quiet)
     with hold_directory(out):
         checkpoint = None
         if args.resume:
@@ -258,11 +263,15 @@ def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
                  checkpoint: dict[str, Any] | None, progress: bool) -> int:
     """Train with the native loop (resuming from ``checkpoint``, read from ``out``, if given) and
     print what it did."""
-    from trainers import loop
-
     start = time.perf_counter()
-    result = loop.train(train_config, env_config, out_dir=out, resume=checkpoint is not None, progress=progress,
-                        checkpoint=checkpoint)
+    try:
+        from trainers import loop
+
+        result = loop.train(train_config, env_config, out_dir=out, resume=checkpoint is not None,
+                            progress=progress, checkpoint=checkpoint)
+    except KeyboardInterrupt:
+        print(interrupted_message(out), file=sys.stderr)
+        return 130
     wall = time.perf_counter() - start
     times = result.history["mission_time_s"][-100:]
     success = result.history["success"][-100:]
@@ -274,6 +283,29 @@ def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
           f"{steps} env steps{resumed} in {wall:.1f} s ({steps / max(wall, 1e-9):.0f} steps/s); "
           f"{recent}\nrun directory: {out}  (uav-marl evaluate {out})")
     return 0
+
+
+def announce_start(out: Path, backend: str, quiet: bool) -> None:
+    """Where the run goes and how to watch it, before the seconds of silence that loading takes."""
+    watch = f"  (watch it: tensorboard --logdir {out / 'tb'})" if importlib.util.find_spec("tensorboard") else ""
+    print(f"run directory: {out}{watch}", file=sys.stderr)
+    if backend == "native" and not quiet:
+        print("loading torch, the learners and the simulator's compiled kernels (the first run after an install "
+              "compiles the kernels: up to a minute) ...", file=sys.stderr)
+
+
+def interrupted_message(out: Path) -> str:
+    """The one line for Ctrl-C during native training: what the run directory keeps and how to go on."""
+    resume = f"uav-marl train --resume --out {shlex.quote(str(out))}"
+    if not (out / CHECKPOINT_NAME).exists():
+        return (f"interrupted before the first checkpoint: nothing to resume in {out}; the same command with "
+                f"--force starts anew there")
+    try:
+        loop_counters = load_checkpoint(out)["loop"]
+    except CheckpointError as err:
+        return f"interrupted; the checkpoint in {out} cannot be resumed: {err}"
+    return (f"interrupted: kept {out / CHECKPOINT_NAME} (update {int(loop_counters['update'])}, "
+            f"{int(loop_counters['episodes'])} episodes); continue with: {resume}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -342,7 +374,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
-    except DirectoryInUse as err:
+    except KeyboardInterrupt:  # before a run starts (train_native reports one interrupted while it runs)
+        print(f"uav-marl {command}: interrupted", file=sys.stderr)
+        return 130
+    except (DirectoryInUse, CommandError) as err:
         print(f"uav-marl {command}: {err}", file=sys.stderr)
         return 2
     except WriteError as err:

@@ -4,6 +4,7 @@ episodes, on the run's EnvConfig or another (``--config``/``--set``); prints a s
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 from collections.abc import Sequence
@@ -12,19 +13,21 @@ from typing import Any
 
 import numpy as np
 
-from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint
+from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, write_atomically
 from trainers.cli import _config_file_values
 from trainers.config import apply_set_options
 from trainers.policy_scope import check_scope, policy_scope
 from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint
+from trainers.rundir import folder_problem
+from uav_marl.cli import CommandError, CommandParser
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.evaluation import evaluate, format_references, format_summary
 
 
 def evaluate_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uav-marl evaluate",
-                                description="Evaluate a trained run (or checkpoint), the greedy baseline and the "
-                                            "planner on the same episodes; prints a summary and writes JSON.")
+    p = CommandParser(prog="uav-marl evaluate",
+                      description="Evaluate a trained run (or checkpoint), the greedy baseline and the "
+                                  "planner on the same episodes; prints a summary and writes JSON.")
     p.add_argument("path", metavar="RUN_DIR_OR_CHECKPOINT")
     p.add_argument("--episodes", type=int, default=100,
                    help="evaluation episodes, the same seeded ones for the policy and the baselines (default 100)")
@@ -106,30 +109,44 @@ def render_episode(policy: Any, env_config: EnvConfig, layout: str, seed: int, p
         if terminated[0] or truncated[0]:
             break
     single = {k: np.asarray(v)[0] for k, v in info.items() if k in ("channel", "power_w", "eta", "rate_bps")}
-    image = rgb_array(Snapshot.from_core(sim, 0, trail, single))
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    matplotlib.image.imsave(path, image)
+    image = io.BytesIO()
+    matplotlib.image.imsave(image, rgb_array(Snapshot.from_core(sim, 0, trail, single)),
+                            format=Path(path).suffix.lstrip(".").lower())
+    write_atomically(Path(path), image.getvalue())
 
 
 def unwritable_file_reason(path: Path) -> str | None:
     """Why ``path`` cannot be written as a new or replaced file (its missing folders made), or None."""
     if path.is_dir():
         return "is a directory"
-    folder = next(p for p in (path.parent, *path.parent.parents) if p.exists())
-    if not folder.is_dir():
-        return f"cannot be created: {folder} is a file, not a folder"
-    if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+    problem = folder_problem(path.parent)
+    if problem is None and path.exists() and not os.access(path, os.W_OK):
         return "is not writable"
-    return None
+    return problem
 
 
-def check_image_format(parser: argparse.ArgumentParser, path: str) -> None:
-    """parser.error unless matplotlib can write an image named ``path`` (by its suffix)."""
+def image_format_problem(path: str) -> str | None:
+    """Why matplotlib cannot write an image named ``path`` (by its suffix), or None."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     formats = FigureCanvasAgg.get_supported_filetypes()
     if Path(path).suffix.lstrip(".").lower() not in formats:
-        parser.error(f"--render: {path} needs one of the suffixes {', '.join('.' + f for f in sorted(formats))}")
+        return f"--render: {path} needs one of the suffixes {', '.join('.' + f for f in sorted(formats))}"
+    return None
+
+
+def output_problem(args: argparse.Namespace, output: Path) -> str | None:
+    """Why the JSON file ``output`` or the ``--render`` image cannot be written, or None: checked
+    before the evaluation, which can take long, rather than when its results are written."""
+    for flag, path in (("--output", output), ("--render", Path(args.render) if args.render else None)):
+        problem = path is not None and unwritable_file_reason(path)
+        if problem:
+            return f"{flag}: {path} {problem}"
+    if output.exists() and not args.overwrite:
+        return f"{output} exists (an earlier evaluation); pass --overwrite to replace it or --output FILE.json"
+    if args.render and Path(args.render).resolve() == output.resolve():
+        return f"--render: {args.render} is also the --output JSON file"
+    return image_format_problem(args.render) if args.render else None
 
 
 def evaluate_main(argv: Sequence[str]) -> int:
@@ -139,17 +156,9 @@ def evaluate_main(argv: Sequence[str]) -> int:
         parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
     target = Path(args.path)
     output = Path(args.output) if args.output else (target if target.is_dir() else target.parent) / "evaluation.json"
-    # Checked before the evaluation, which can take long, rather than when its results are written.
-    for flag, path in (("--output", output), ("--render", Path(args.render) if args.render else None)):
-        problem = path is not None and unwritable_file_reason(path)
-        if problem:
-            parser.error(f"{flag}: {path} {problem}")
-    if output.exists() and not args.overwrite:
-        parser.error(f"{output} exists (an earlier evaluation); pass --overwrite to replace it or --output FILE.json")
-    if args.render and Path(args.render).resolve() == output.resolve():
-        parser.error(f"--render: {args.render} is also the --output JSON file")
-    if args.render:
-        check_image_format(parser, args.render)
+    problem = output_problem(args, output)
+    if problem:  # the command line parsed: the message alone, no usage text
+        raise CommandError(problem)
     policy, run_env_config, layout, kind, scope = load_policy(args.path, args.deterministic, args.seed)
     env_config = evaluation_env_config(run_env_config, args.config, args.set)
     check_scope(scope, env_config, f"the policy of {args.path}")
@@ -161,8 +170,7 @@ def evaluate_main(argv: Sequence[str]) -> int:
         "env_config": as_dict(env_config),
         "changed_from_run": {k: v for k, v in as_dict(env_config).items() if as_dict(run_env_config)[k] != v},
     }
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(report, indent=2) + "\n")
+    write_atomically(output, (json.dumps(report, indent=2) + "\n").encode())
     if args.render:
         render_episode(policy, env_config, layout, args.seed, args.render)
     if args.json:

@@ -3,7 +3,10 @@ its results folder) for as long as it writes there.
 
 The lock is ``fcntl.flock`` on ``DIR/.lock``, which holds the holder's PID. The operating system
 releases it when the holder's file is closed, also when the process is killed, so a killed run never
-leaves a stale lock behind. While a directory is held, SIGTERM unwinds the holder like Ctrl-C does
+leaves a stale lock behind (its ``.lock`` file stays, harmless: nobody holds it). A holder that ends
+normally or by an exception removes ``.lock`` while it still holds it; a process that locked the file
+just before it was removed sees that the name no longer leads to its file and locks the new one, so
+the removal never lets two holders in. While a directory is held, SIGTERM unwinds the holder like Ctrl-C does
 (``finally`` blocks run; a SIGTERM handler the program set already is kept) and the ``*.tmp`` files,
 the halves of writes that did not finish, are removed on the way out: the directory's and those of
 the folders the holder names (an experiment's ``histories/``). Not every folder below: an experiment's
@@ -106,15 +109,7 @@ def hold_directory(directory: str | Path, what: str = "run directory",
     if key in _held:
         yield directory
         return
-    fd = os.open(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        pid = _pid_in(fd)
-        os.close(fd)
-        raise DirectoryInUse(in_use_message(directory, pid, what)) from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    fd = _lock(directory, what)
     _held[key] = fd
     try:
         with _sigterm_unwinds():
@@ -125,7 +120,52 @@ def hold_directory(directory: str | Path, what: str = "run directory",
                 for leftover in folder.glob("*.tmp"):
                     leftover.unlink(missing_ok=True)
             del _held[key]
+            with contextlib.suppress(OSError):
+                (directory / LOCK_NAME).unlink()  # still held: see the module docstring
             os.close(fd)
+
+
+def _lock(directory: Path, what: str) -> int:
+    """The descriptor of ``directory``'s lock file, locked and holding this PID; DirectoryInUse if
+    another process holds it."""
+    path = directory / LOCK_NAME
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _pid_in(fd)
+            os.close(fd)
+            raise DirectoryInUse(in_use_message(directory, pid, what)) from None
+        try:
+            if os.path.samestat(os.fstat(fd), os.stat(path)):
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # its holder removed it between our open and our lock: lock the file there now
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def directory_problem(directory: Path) -> str | None:
+    """Why ``directory`` cannot be used as a run directory or results folder (made with its missing
+    parents, files written in it), or None."""
+    if directory.exists() and not directory.is_dir():
+        return "is a file, not a folder"
+    return folder_problem(directory)
+
+
+def folder_problem(folder: Path) -> str | None:
+    """Why files cannot be created in ``folder`` (made with its missing parents), or None."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        return f"cannot be created: {existing} is a file, not a folder"
+    if os.statvfs(existing).f_flag & os.ST_RDONLY:
+        return f"is on a read-only filesystem ({existing})"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"is not writable ({existing})"
+    return None
 
 
 @contextlib.contextmanager

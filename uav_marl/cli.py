@@ -4,14 +4,42 @@ front end (every command) is :mod:`trainers.cli`; nothing in ``uav_marl`` import
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
+import re
 from collections.abc import Sequence
+from typing import Any
 
 from uav_marl.baselines import BASELINES
 from uav_marl.config import EnvConfig, from_mapping, load_yaml, parse_set_option
 from uav_marl.evaluation import evaluate, format_summary
 from uav_marl.planning import OBJECTIVES, SIC_ORDERS, TRAJECTORIES, make_planner
 from uav_marl.vector import LAYOUTS
+
+
+class CommandError(Exception):
+    """A command line that parsed but cannot be carried out (a file in the way, an earlier result):
+    ``uav-marl`` prints the message alone, without the usage text, and exits with status 2."""
+
+
+class CommandParser(argparse.ArgumentParser):
+    """The parser of every ``uav-marl`` command: an abbreviated option is refused (argparse would take
+    ``--agent 2`` for ``--agents 2``, or any prefix for the one option it starts), and an unknown option
+    is answered with the closest known one ("did you mean --agents?")."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, allow_abbrev=False, **kwargs)
+
+    def parse_args(self, args: Sequence[str] | None = None, namespace: Any = None) -> Any:  # type: ignore[override]
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            unknown = next((extra.split("=", 1)[0] for extra in extras if extra.startswith("-")), None)
+            # Every option the help names (the help is argparse's public view of them).
+            known = sorted(set(re.findall(r"(?<![\w-])--?[A-Za-z][\w-]*", self.format_help())))
+            close = difflib.get_close_matches(unknown, known, n=1) if unknown else []
+            self.error(f"unrecognized arguments: {' '.join(extras)}"
+                       + (f" (did you mean {close[0]}?)" if close else ""))
+        return parsed
 
 
 def env_config_from_args(config_path: str | None, assignments: Sequence[str]) -> EnvConfig:
@@ -22,8 +50,8 @@ def env_config_from_args(config_path: str | None, assignments: Sequence[str]) ->
 
 
 def baseline_main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="uav-marl baseline",
-                                     description="Run a non-learning policy and report mission time.")
+    parser = CommandParser(prog="uav-marl baseline",
+                           description="Run a non-learning policy and report mission time.")
     parser.add_argument("name", choices=sorted(BASELINES))
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)

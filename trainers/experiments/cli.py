@@ -17,13 +17,14 @@ from trainers.experiments.jobs import make_jobs
 from trainers.experiments.runner import run_experiment, write_outputs
 from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, Experiment, load_experiment
 from trainers.experiments.store import HistoryFileError, RunsFileError, read_runs
-from trainers.rundir import DirectoryInUse, hold_directory
+from trainers.rundir import DirectoryInUse, directory_problem, hold_directory
+from uav_marl.cli import CommandError, CommandParser
 from uav_marl.config import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="uav-marl experiment",
-                                     description="Regenerate a figure of the paper (Sec. V) from seeded runs.")
+    parser = CommandParser(prog="uav-marl experiment",
+                           description="Regenerate a figure of the paper (Sec. V) from seeded runs.")
     parser.add_argument("name", choices=(*EXPERIMENTS, "all", "report", "generalisation"),
                         help="users (Fig. 4), datasize (Fig. 5b), lambda (Fig. 5a), training (Fig. 6), all; "
                         "or report: the paper's claims checked against the runs under --out (OUT/claims.md); "
@@ -55,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
         return 130
-    except (RunsFileError, HistoryFileError, DirectoryInUse) as err:
+    except (RunsFileError, HistoryFileError, DirectoryInUse, CommandError) as err:
         print(f"uav-marl experiment: {err}", file=sys.stderr)
         return 2
     except WriteError as err:
@@ -74,6 +75,9 @@ def _main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--{option.replace('_', '-')}: {value} is out of range; allowed [1, inf)")
     if args.config and args.name == "all":
         parser.error("--config names one experiment; it cannot be used with 'all'")
+    problem = None if args.dry_run else directory_problem(Path(args.out))
+    if problem:
+        raise CommandError(f"--out: {args.out} {problem}")
     if args.name == "generalisation":
         return _generalisation(args)
     if args.name == "report":

@@ -1,0 +1,139 @@
+"""What a newcomer meets first (issue 29): abbreviated options, Ctrl-C, the run directory printed at
+the start, what a run leaves behind, a full disk in evaluate, an unusable --out."""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from trainers import rundir
+from trainers.cli import main as uav_main
+from uav_marl.configs import CONFIG_DIR
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--env-config", str(CONFIG_DIR / "easy.yaml"), "--set", "train.num_envs=4",
+        "--set", "train.rollout_steps=8", "--set", "train.hidden_sizes=[16]", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("first") / "run"
+    assert uav_main(["train", *TINY, "--steps", "32", "--out", str(run)]) == 0
+    return run
+
+
+@pytest.mark.parametrize(("argv", "suggestion"), [
+    (["train", "--agent", "2", "--steps", "1", "--out", "{tmp}/run"], "--agent 2 (did you mean --agents?)"),
+    (["evaluate", "{tmp}/run", "--determ"], "--determ (did you mean --deterministic?)"),
+    (["experiment", "users", "--dry-ru", "--out", "{tmp}"], "--dry-ru (did you mean --dry-run?)"),
+    (["baseline", "greedy", "--episode", "1"], "--episode 1 (did you mean --episodes?)"),
+])
+def test_an_abbreviated_option_is_refused_with_the_option_it_may_mean(argv, suggestion, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        uav_main([arg.format(tmp=tmp_path) for arg in argv])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1].endswith(f"error: unrecognized arguments: {suggestion}")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_clean_run_leaves_no_lock_file(trained_run):
+    assert sorted(p.name for p in trained_run.iterdir()) == ["checkpoint.pt", "config.yaml", "episodes.csv",
+                                                            "metrics.csv", "tb"]
+
+
+def test_removing_the_lock_file_never_lets_two_processes_hold_a_directory(tmp_path, monkeypatch):
+    """A process that opened ``.lock`` just before its holder removed it (and another process took the
+    new one) locks a file nobody else sees: it must notice, and meet the new holder."""
+    directory = tmp_path / "run"
+    directory.mkdir()
+    lock = directory / rundir.LOCK_NAME
+    real_open = os.open
+    others: list[int] = []
+
+    def open_then_lose_the_race(path, flags, mode=0o777):
+        fd = real_open(path, flags, mode)
+        if not others:  # meanwhile: the file is removed, and another process creates and holds a new one
+            lock.unlink()
+            others.append(real_open(lock, os.O_RDWR | os.O_CREAT, 0o644))
+            fcntl.flock(others[0], fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+
+    monkeypatch.setattr(rundir.os, "open", open_then_lose_the_race)
+    try:
+        with pytest.raises(rundir.DirectoryInUse), rundir.hold_directory(directory):
+            pass
+    finally:
+        os.close(others[0])
+
+
+def test_ctrl_c_is_one_line_naming_the_checkpoint_kept_and_the_resume_command(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "train", *TINY, "--set", "train.checkpoint_every=1",
+                             "--steps", "10000000", "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (out / "checkpoint.pt").exists():
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    lines = err.splitlines()
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert lines[0] == f"run directory: {out}  (watch it: tensorboard --logdir {out / 'tb'})"  # at the start
+    match = re.fullmatch(rf"interrupted: kept {out}/checkpoint\.pt \(update (\d+), \d+ episodes\); continue with: "
+                         rf"uav-marl train --resume --out {out}", lines[-1])
+    assert match, lines[-1]
+    import torch
+
+    assert int(match[1]) == int(torch.load(out / "checkpoint.pt", weights_only=True)["loop"]["update"])
+    assert not (out / rundir.LOCK_NAME).exists()
+
+
+def test_a_full_disk_in_evaluate_is_one_line_and_leaves_no_file_that_blocks_the_rerun(trained_run, monkeypatch,
+                                                                                      capsys):
+    output = trained_run.parent / "full.json"
+    argv = ["evaluate", str(trained_run), "--episodes", "2", "--output", str(output)]
+    real = os.fsync
+
+    def fsync(fd):
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(str(output)):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    assert uav_main(argv) == 1
+    assert capsys.readouterr().err == (f"uav-marl evaluate: cannot write {output}: No space left on device (ENOSPC); "
+                                       f"the previous full.json is intact\n")
+    assert not output.exists() and not list(output.parent.glob("*.tmp"))
+    monkeypatch.setattr(os, "fsync", real)
+    assert uav_main(argv) == 0 and output.stat().st_size > 0
+
+
+@pytest.mark.parametrize("case", ["file", "under a file", "read-only"])
+@pytest.mark.parametrize("command", ["train", "experiment"])
+def test_an_unusable_out_is_one_line(command, case, tmp_path, monkeypatch, capsys):
+    (tmp_path / "file").write_text("not a folder")
+    out = {"file": tmp_path / "file", "under a file": tmp_path / "file" / "run", "read-only": tmp_path / "ro"}[case]
+    if case == "read-only":  # a filesystem mounted read-only, as statvfs reports it
+        real = os.statvfs
+        monkeypatch.setattr(os, "statvfs", lambda path: os.statvfs_result(
+            (*real(path)[:8], real(path).f_flag | os.ST_RDONLY, real(path).f_namemax)))
+    argv = (["train", *TINY, "--steps", "8"] if command == "train" else ["experiment", "users", "--quick"])
+    assert uav_main([*argv, "--out", str(out)]) == 2
+    reason = {"file": "is a file, not a folder", "under a file": f"cannot be created: {tmp_path / 'file'} is a file, "
+              "not a folder", "read-only": f"is on a read-only filesystem ({tmp_path})"}[case]
+    assert capsys.readouterr().err == f"uav-marl {command}: --out: {out} {reason}\n"
+    assert not (tmp_path / "ro").exists()
