@@ -119,12 +119,14 @@ def pair_features(remaining: torch.Tensor, cnr: torch.Tensor) -> torch.Tensor:
 
 
 class SetEncoder(nn.Module):
-    """One DeepSets block over the user tokens: z_n = rho([phi(token_n), mean_k phi(token_k)])."""
+    """One DeepSets block over the user tokens: z_n = rho([phi(token_n), mean_k phi(token_k)]), phi
+    the hidden layers of ``hidden_sizes`` but the last (the one layer where there is one), rho the last:
+    as deep as the MLP, and each layer runs once per user."""
 
     def __init__(self, layout: ObservationLayout, config: TrainConfig) -> None:
         super().__init__()
         self.layout = layout
-        self.phi, width = mlp(layout.token_dim, config.hidden_sizes, config.activation)
+        self.phi, width = mlp(layout.token_dim, config.hidden_sizes[:-1] or config.hidden_sizes, config.activation)
         self.rho, self.width = mlp(2 * width, (config.hidden_sizes[-1],), config.activation)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
