@@ -120,6 +120,14 @@ def load_generalisation(path: str | Path | None = None, quick: bool = False, **o
     return experiment
 
 
+def run_name(experiment: Generalisation, learner: Learner, seed: int) -> str:
+    """The folder of a learner's run under ``runs/``, named by what it trains with: a changed learner
+    trains anew instead of resuming a run of other settings."""
+    train = {k: v for k, v in as_dict(experiment.train_config(learner, seed)).items() if k != "learner_workers"}
+    payload = json.dumps({"train": train, "env": as_dict(experiment.train_env(learner))}, sort_keys=True)
+    return f"{learner.name}_s{seed}_{hashlib.sha256(payload.encode()).hexdigest()[:8]}"
+
+
 def config_hash(experiment: Generalisation, learner: Learner, seed: int, num_users: int) -> str:
     """What a row's numbers depend on: the training configs, the evaluation N and episodes."""
     payload = {"train": as_dict(experiment.train_config(learner, seed)), "env": as_dict(experiment.train_env(learner)),
@@ -191,7 +199,7 @@ def run_generalisation(experiment: Generalisation, out_root: str | Path = "resul
                     points.append((n, env))
             if not points:
                 continue
-            result = train(cfg, train_env, out_dir=out / "runs" / f"{learner.name}_s{seed}", resume=True)
+            result = train(cfg, train_env, out_dir=out / "runs" / run_name(experiment, learner, seed), resume=True)
             policy = result.policy(deterministic=True)
             for n, env in points:
                 references.setdefault(n, _references(env, experiment.spec.eval_episodes))
