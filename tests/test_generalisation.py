@@ -145,3 +145,14 @@ learners:
     assert (out / "runs.csv").read_text() == before  # nothing left to evaluate
     spec.write_text(spec.read_text() + "  typo: {numusers: 3}\n")
     assert experiment_main(args) == 2
+
+
+def test_the_num_users_mix_flag(tmp_path, capsys):
+    from trainers.cli import train_parser, users_mix
+
+    assert users_mix("4-8") == [4, 5, 6, 7, 8] and users_mix("4,6") == [4, 6]
+    with pytest.raises(SystemExit):
+        train_parser().parse_args(["--num-users-mix", "four"])
+    assert "expected N,N,... or LOW-HIGH" in capsys.readouterr().err
+    assert uav_main(["train", "--num-users-mix", "4-6", "--steps", "8", "--out", str(tmp_path / "r"), "--quiet"]) == 2
+    assert "num_users_mix: [4, 5, 6] needs network 'deepsets'" in capsys.readouterr().err
