@@ -105,6 +105,19 @@ def test_rllib_recipe_trains_two_updates(tmp_path, monkeypatch):
     assert np.isfinite(actions[CONTINUOUS_AGENT]).all()
 
 
+@needs("ray")
+def test_rllib_env_copies_follow_the_data_curriculum():
+    from trainers.rllib.env_wrapper import env_context, env_creator
+
+    curriculum = {"start_fraction": 0.5, "ramp_fraction": 0.5, "budget_steps": 40}
+    env = env_creator(env_context("hybrid", CONFIG, 0.1, True, curriculum=curriculum))
+    env.reset(seed=0)
+    assert env.par_env.data_fraction == 0.5
+    for _ in range(20):
+        env.step({agent: env.action_space[agent].sample() for agent in env.agents})
+    assert env.par_env.data_fraction == 1.0  # the ramp is over after half of the copy's 40 steps
+
+
 def _record(key: str, seed: int, ratio: float, success: float, rate: float, env: str = "batched", **extra):
     planner = 33.0
     report = {"policy": {"mission_time_s": {"mean": ratio * planner}, "success_rate": success},

@@ -76,8 +76,7 @@ def test_budget_and_envs_per_runner():
                                       "train.utility_advantage=true", "train.potential_shaping=10",
                                       "train.normalize_obs=true", "train.squash_actions=true",
                                       "train.squash_model_scales=true", "train.model_scale_log_std_init=-2",
-                                      "train.channel_head=per_user", "train.initial_power=max",
-                                      "train.curriculum_data_fraction=0.5"])
+                                      "train.channel_head=per_user", "train.initial_power=max"])
 def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
     train, _ = rllib_configs("--set", override)
     with pytest.raises(ConfigError, match="rllib backend"):
@@ -85,6 +84,15 @@ def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
     assert uav_marl_main(["train", "--backend", "rllib", "--set", override, "--steps", "10",
                           "--out", str(tmp_path / "run")]) == 2
     assert "not available in the rllib backend" in capsys.readouterr().err
+
+
+def test_the_data_curriculum_reaches_every_env_copy():
+    """curriculum_data_fraction < 1 is accepted; each copy follows it over its share of the budget."""
+    train, _ = rllib_configs("--set", "train.curriculum_data_fraction=0.5")
+    algorithm.check_supported(train)
+    assert algorithm.copy_curriculum(train, 10_000, 64) == {"start_fraction": 0.5, "ramp_fraction": 0.2,
+                                                            "budget_steps": 157}
+    assert algorithm.copy_curriculum(train.replace(curriculum_data_fraction=1.0), 10_000, 64) is None
 
 
 def test_one_set_of_resume_rules_for_both_backends(tmp_path, capsys):

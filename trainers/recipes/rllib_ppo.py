@@ -6,12 +6,14 @@
 
 The same training as ``uav-marl train --backend rllib --agents 2 --steps S``: configs/train/hybrid.yaml
 with ``trainers.config.RLLIB_BASE_VALUES`` on top (the options RLlib's PPO cannot express: MLP channel
-head, no utility advantage, power mean started mid-range, one log-std for all Box entries, no data
-curriculum), 64 env copies (RLlib's vector env inside the driver with 0 env runners, or split over
-``--num-env-runners`` processes), 2048 env steps per update, 4 epochs of 512-step minibatches, Adam 6e-4
-annealed to 0, T_max reported as terminated (docs/interop.md lists the mapping). The env reaches RLlib
-through RLlib's ``ParallelPettingZooEnv``: one PettingZoo env per copy, stepped one at a time.
-``--resume`` continues from the checkpoint in ``--out`` (a budget longer than one sitting).
+head, no utility advantage, power mean started mid-range, one log-std for all Box entries), except
+that the data curriculum is on (each env copy follows ``uav_marl.curriculum.data_curriculum`` over its
+share of the budget: 0.5 U to U over the first 20%). 64 env copies (RLlib's vector env inside the
+driver with 0 env runners, or split over ``--num-env-runners`` processes), 2048 env steps per update,
+4 epochs of 512-step minibatches, Adam 6e-4 annealed to 0, T_max reported as terminated
+(docs/interop.md lists the mapping). The env reaches RLlib through RLlib's ``ParallelPettingZooEnv``:
+one PettingZoo env per copy, stepped one at a time. ``--resume`` continues from the checkpoint in
+``--out`` (a budget longer than one sitting).
 """
 
 from __future__ import annotations
@@ -35,8 +37,8 @@ def train(env_config: EnvConfig, steps: int, seed: int = 0, num_env_runners: int
     from trainers.rllib.ray_setup import init_ray, loopback_environment
     from trainers.rllib.training import train as rllib_train
 
-    train_config = recipe_train_config(seed, steps, num_envs=num_envs, rollout_steps=rollout_steps,
-                                       **RLLIB_BASE_VALUES)
+    base = {key: value for key, value in RLLIB_BASE_VALUES.items() if key != "curriculum_data_fraction"}
+    train_config = recipe_train_config(seed, steps, num_envs=num_envs, rollout_steps=rollout_steps, **base)
     folder = Path(out) if out else Path(tempfile.mkdtemp(prefix="rllib-recipe-"))
     loopback_environment(None)
     init_ray(None, num_cpus=num_env_runners + 1)

@@ -25,18 +25,25 @@ def check_supported(train: TrainConfig) -> None:
                    "model_scale_log_std_init": train.model_scale_log_std_init is not None,
                    "channel_head": train.channel_head != "mlp",
                    "initial_power": train.initial_power != "mid",
-                   "curriculum_data_fraction": train.has_data_curriculum,
                    "network": train.network != "mlp", "num_users_mix": bool(train.num_users_mix)}
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
         raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
                           "has no KL early stop, always standardises advantages, has one advantage per agent, "
-                          "learns from the env's rewards with its own networks and clipped Gaussians, on the "
-                          "env's data size throughout); use the "
+                          "learns from the env's rewards with its own networks and clipped Gaussians); use the "
                           "native trainer or clip_vloss false, target_kl null, norm_adv true, utility_advantage "
                           "false, potential_shaping 0, normalize_obs false, squash_actions false, "
                           "squash_model_scales false, model_scale_log_std_init null, channel_head mlp, "
-                          "initial_power mid, curriculum_data_fraction 1, network mlp, num_users_mix []")
+                          "initial_power mid, network mlp, num_users_mix []")
+
+
+def copy_curriculum(train: TrainConfig, total_env_steps: int | None, copies: int) -> dict | None:
+    """The data curriculum each env copy follows from its own steps (``uav_marl.curriculum.data_curriculum``):
+    the TrainConfig's fractions over the copy's share of ``total_env_steps``; None without a curriculum."""
+    if not train.has_data_curriculum or not total_env_steps:
+        return None
+    return {"start_fraction": train.curriculum_data_fraction, "ramp_fraction": train.curriculum_budget_fraction,
+            "budget_steps": max(1, -(-int(total_env_steps) // copies))}
 
 
 def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runners: int = 0,
@@ -65,6 +72,7 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
     if envs_per_env_runner is None:
         envs_per_env_runner = envs_per_runner(train, num_env_runners)
     agents = list(LAYOUTS[train.layout])
+    copies = int(envs_per_env_runner) * max(1, int(num_env_runners))
     lr: Any = train.learning_rate
     if train.anneal_lr and total_env_steps:
         lr = [[0, train.learning_rate], [int(total_env_steps), 0.0]]
@@ -75,6 +83,7 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
         .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
         .framework("torch")
         .environment(ENV_ID, env_config=env_context(train.layout, env_config, train.reward_scale,
+                                                    curriculum=copy_curriculum(train, total_env_steps, copies),
                                                     truncation_ends_task=not train.bootstrap_truncation))
         .env_runners(num_env_runners=int(num_env_runners), num_envs_per_env_runner=int(envs_per_env_runner),
                      rollout_fragment_length=rollout_fragment_length, num_cpus_per_env_runner=1)

@@ -10,6 +10,7 @@ import gymnasium as gym
 
 from trainers.config import TrainConfig
 from uav_marl.config import EnvConfig, as_dict, from_mapping
+from uav_marl.curriculum import data_curriculum
 
 ENV_ID = "uav_semcom_v0_rllib"
 
@@ -70,7 +71,7 @@ def _parallel_pettingzoo_env_class() -> type:
 
 def env_creator(env_context: dict) -> Any:
     """RLlib env factory: ``env_context`` holds ``layout``, ``config`` (EnvConfig as a dict),
-    ``reward_scale`` and ``truncation_ends_task`` (see :func:`env_context`; missing entries take the
+    ``reward_scale``, ``truncation_ends_task`` and ``curriculum`` (see :func:`env_context`; missing entries take the
     TrainConfig defaults, as the native learner would); RLlib adds its worker/vector indices, which
     are ignored."""
     from uav_marl.env import parallel_env
@@ -79,6 +80,8 @@ def env_creator(env_context: dict) -> Any:
     config = from_mapping(EnvConfig, dict(env_context.get("config") or {}))
     raw = parallel_env(layout=env_context.get("layout", defaults.layout), config=config,
                        render_mode=env_context.get("render_mode"))
+    if env_context.get("curriculum"):
+        raw = data_curriculum(raw, **env_context["curriculum"])
     return _parallel_pettingzoo_env_class()(
         raw, reward_scale=env_context.get("reward_scale", defaults.reward_scale),
         truncation_ends_task=env_context.get("truncation_ends_task", not defaults.bootstrap_truncation))
@@ -91,7 +94,9 @@ def register() -> None:
     register_env(ENV_ID, env_creator)
 
 
-def env_context(layout: str, env_config: EnvConfig, reward_scale: float, truncation_ends_task: bool) -> dict:
-    """The env_config RLlib hands to :func:`env_creator` in every env runner."""
+def env_context(layout: str, env_config: EnvConfig, reward_scale: float, truncation_ends_task: bool,
+                curriculum: dict | None = None) -> dict:
+    """The env_config RLlib hands to :func:`env_creator` in every env runner; ``curriculum`` (the
+    arguments of ``uav_marl.curriculum.data_curriculum``) makes each copy follow the data curriculum."""
     return {"layout": layout, "config": as_dict(env_config), "reward_scale": float(reward_scale),
-            "truncation_ends_task": bool(truncation_ends_task)}
+            "truncation_ends_task": bool(truncation_ends_task), "curriculum": curriculum}
