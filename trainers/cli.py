@@ -9,7 +9,6 @@ install); ``train`` and ``evaluate`` import torch when they run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import difflib
 import importlib.util
 import shlex
@@ -25,8 +24,8 @@ from trainers.config import (
     TrainConfig,
     apply_set_options,
     build_configs,
+    config_file_values,
     layout_from_flags,
-    load_train_yaml,
 )
 from trainers.rllib.checkpoints import is_checkpoint, read_checkpoint_meta
 from trainers.rundir import LOCK_NAME, DirectoryInUse, directory_problem, hold_directory, in_use_message, lock_holder
@@ -113,17 +112,9 @@ def _given(args: argparse.Namespace, flags: tuple[tuple[str, str], ...]) -> list
     return [flag for name, flag in flags if getattr(args, name) not in (None, False)]
 
 
-def _config_file_values(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(TrainConfig values, EnvConfig values) of a ``--config`` file."""
-    values = load_yaml(path)
-    if values and set(values) <= {f.name for f in dataclasses.fields(EnvConfig)}:
-        return {}, values
-    return load_train_yaml(path)
-
-
 def configs_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[TrainConfig, EnvConfig]:
     """Defaults < --config file < --env-config file < --set < explicit flags (both backends)."""
-    train_values, env_values = _config_file_values(args.config) if args.config else ({}, {})
+    train_values, env_values = config_file_values(args.config) if args.config else ({}, {})
     if args.backend == "rllib":
         train_values = {**RLLIB_BASE_VALUES, **train_values}
     if args.env_config:

@@ -9,7 +9,7 @@ YAML file (relative to the train file).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -258,6 +258,15 @@ def load_train_yaml(path: str | Path) -> tuple[dict, dict]:
     else:
         raise ConfigError(f"config file {path}: 'env' must be a mapping of EnvConfig fields or a file path")
     return values, env_values
+
+
+def config_file_values(path: str | Path) -> tuple[dict, dict]:
+    """(TrainConfig values, EnvConfig values) of a ``--config`` file: a file of EnvConfig fields only is
+    the env part, any other file a train YAML (``load_train_yaml``)."""
+    values = load_yaml(path)
+    if values and set(values) <= {f.name for f in fields(EnvConfig)}:
+        return {}, values
+    return load_train_yaml(path)
 
 
 def build_configs(train_values: dict | None = None, env_values: dict | None = None) -> tuple[TrainConfig,

@@ -14,8 +14,7 @@ from typing import Any
 import numpy as np
 
 from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, write_atomically
-from trainers.cli import _config_file_values
-from trainers.config import apply_set_options
+from trainers.config import apply_set_options, config_file_values
 from trainers.policy_scope import check_scope, policy_scope
 from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint
 from trainers.rundir import folder_problem
@@ -79,7 +78,7 @@ def evaluation_env_config(run_config: EnvConfig, config_file: str | None, assign
     part) and then the ``--set`` assignments (``KEY`` or ``env.KEY``) in its place."""
     values = as_dict(run_config)
     if config_file:
-        file_train, file_env = _config_file_values(config_file)
+        file_train, file_env = config_file_values(config_file)
         if file_train and not file_env:
             raise ConfigError(f"--config: {config_file} holds no EnvConfig fields (evaluate changes the system, not "
                               f"the training: give EnvConfig keys or a train YAML with an 'env' entry)")
