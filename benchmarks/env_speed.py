@@ -34,8 +34,9 @@ import numba
 import numpy as np
 
 import uav_marl
-from uav_marl import UAVSemComVector, kernel
+from uav_marl import UAVSemComVector, fading_draws
 from uav_marl.baselines import make_random
+from uav_marl.jit import MAX_THREADS
 from uav_marl.vector import ENGINES
 
 THREADED = "kernel_threads"  # the kernel engine on --threads threads (batched rows)
@@ -160,15 +161,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-first-step", action="store_true", help="skip timing a fresh process's first step")
     parser.add_argument("--scaling", action="store_true", help="only the step cost over a grid of N and M")
     parser.add_argument("--scaling-batch", type=int, default=64, metavar="B", help="B of --scaling (default 64)")
-    parser.add_argument("--threads", type=int, default=kernel.MAX_THREADS, metavar="T",
-                        help=f"threads of the batched kernel's extra column, 1 for none (default {kernel.MAX_THREADS}, "
+    parser.add_argument("--threads", type=int, default=MAX_THREADS, metavar="T",
+                        help=f"threads of the batched kernel's extra column, 1 for none (default {MAX_THREADS}, "
                              f"numba's NUMBA_NUM_THREADS)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.duration <= 0 or args.warmup < 0 or any(b < 1 for b in args.batch_sizes):
         parser.error("--repeats and --batch-sizes must be >= 1, --duration > 0, --warmup >= 0")
-    if not 1 <= args.threads <= kernel.MAX_THREADS:
-        parser.error(f"--threads must be in [1, {kernel.MAX_THREADS}] (numba's NUMBA_NUM_THREADS)")
+    if not 1 <= args.threads <= MAX_THREADS:
+        parser.error(f"--threads must be in [1, {MAX_THREADS}] (numba's NUMBA_NUM_THREADS)")
     if args.scaling:
         rows = scaling(args.layout, args.scaling_batch, args.repeats, args.duration, args.warmup)
         if args.json:
@@ -184,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         "numpy": np.__version__, "numba": numba.__version__, "machine": platform.machine(),
         "threads": args.threads, "threading_layer": None,
         # Whether the kernel engine draws the fading in numba (numba's normals checked to be numpy's) or with numpy.
-        "compiled_draws": kernel.compiled_draws_match_numpy(),
+        "compiled_draws": fading_draws.compiled_draws_match_numpy(),
     }
     results["single"] = compare_engines(lambda engine, d: time_single(config, args.layout, engine, d),
                                         args.repeats, args.duration, args.warmup)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uav_marl import kernel
+from uav_marl import fading_draws
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,7 +28,7 @@ def test_env_speed_benchmark_runs(capsys):
                         "--no-first-step", "--threads", "1", "--json"]) == 0
     results = json.loads(capsys.readouterr().out)
     assert (results["num_users"], results["num_channels"]) == (5, 3) and "first_step_s" not in results
-    assert results["compiled_draws"] is kernel.compiled_draws_match_numpy() is True
+    assert results["compiled_draws"] is fading_draws.compiled_draws_match_numpy() is True
     assert set(results["batched"]) == {"1", "8"}
     for row in [results["single"], *results["batched"].values()]:
         for engine in ("kernel", "reference"):

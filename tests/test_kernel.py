@@ -112,21 +112,21 @@ def test_kernel_matches_reference(layout, num_users, num_channels):
 
 @pytest.mark.parametrize("k_factor", [0.0, 10.0, 1e4])
 def test_fading_blocks_are_the_references_draw(k_factor):
-    """kernel.draw_power_gain_blocks takes from each copy's generator exactly what
+    """fading_draws.draw_power_gain_blocks takes from each copy's generator exactly what
     physics.rician_power_gain takes and gives the same |g|^2 bit for bit: 0.73M normals per K, so that
     the ziggurat's rare branches (the wedge and the tail, which call exp and log) are met too. Three of
     four copies are drawn; the fourth's block and generator are left as they were."""
-    from uav_marl import kernel, physics
+    from uav_marl import fading_draws, physics
 
     los, scatter = physics.rician_amplitudes(k_factor)
     drawn_copies = np.array([2, 0, 3])
     for seed, shape in enumerate([(128, 5, 3), (16, 64, 16), (1, 1, 1), (128, 1, 16)]):
         drawn = [np.random.default_rng([seed, copy]) for copy in range(4)]
         expected = [np.random.default_rng([seed, copy]) for copy in range(4)]
-        rngs = kernel.generator_list(drawn)
+        rngs = fading_draws.generator_list(drawn)
         fading = np.full((4, *shape), -1.0)
         for _ in range(6):
-            kernel.draw_power_gain_blocks(rngs, drawn_copies, 0, 3, los, scatter, fading)
+            fading_draws.draw_power_gain_blocks(rngs, drawn_copies, 0, 3, los, scatter, fading)
             for copy in drawn_copies:
                 np.testing.assert_array_equal(fading[copy], physics.rician_power_gain(expected[copy], shape, k_factor))
         assert np.all(fading[1] == -1.0)
@@ -136,17 +136,17 @@ def test_fading_blocks_are_the_references_draw(k_factor):
 def test_the_draw_check_holds_here_and_can_fail(monkeypatch):
     """The compiled draws are in use on this numpy and numba (else the tests above would test the
     fallback only), and the check fails when the reference gives other numbers or takes other draws."""
-    from uav_marl import kernel, physics
+    from uav_marl import fading_draws, physics
 
-    assert kernel.compiled_draws_match_numpy()
+    assert fading_draws.compiled_draws_match_numpy()
     assert UAVSemComVector(2, "hybrid")._compiled_draws
     reference = physics.rician_power_gain
     monkeypatch.setattr(physics, "rician_power_gain", lambda rng, *shape_k: np.nextafter(reference(rng, *shape_k), 2))
-    assert not kernel.draws_match_reference(kernel.DRAW_PROBES[:1])
+    assert not fading_draws.draws_match_reference(fading_draws.DRAW_PROBES[:1])
     monkeypatch.setattr(physics, "rician_power_gain", lambda rng, *shape_k: reference(rng, *shape_k) + 0 * rng.random())
-    assert not kernel.draws_match_reference(kernel.DRAW_PROBES[:1])
+    assert not fading_draws.draws_match_reference(fading_draws.DRAW_PROBES[:1])
     monkeypatch.setattr(physics, "rician_power_gain", reference)
-    assert kernel.draws_match_reference(kernel.DRAW_PROBES[:1])
+    assert fading_draws.draws_match_reference(fading_draws.DRAW_PROBES[:1])
 
 
 @pytest.mark.parametrize("duplicate", ["deepcopy", "pickle"])
@@ -288,11 +288,11 @@ def parallel_env_run(cfg: EnvConfig, steps: int) -> list:
 
 
 def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch):
-    """With the draw check failing (kernel.compiled_draws_match_numpy False), the kernel engine draws
+    """With the draw check failing (fading_draws.compiled_draws_match_numpy False), the kernel engine draws
     the fading with numpy in Python: the same observations, rewards, infos, fading blocks and
     generator states as the compiled draws, over refills (16 slots a block) and autoresets, for the
     batched simulator and the ParallelEnv."""
-    from uav_marl import kernel
+    from uav_marl import fading_draws
 
     cfg = EnvConfig(num_users=64, num_channels=16, max_time_s=3.0)
     compiled = UAVSemComVector(3, "hybrid", cfg)
@@ -300,7 +300,7 @@ def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch)
     slots = [random_actions(compiled, rng) for _ in range(40)]
     expected_reset, expected = compiled.reset(seed=9), [compiled.step(actions) for actions in slots]
     expected_single = parallel_env_run(cfg, 40)
-    monkeypatch.setattr(kernel, "compiled_draws_match_numpy", lambda: False)
+    monkeypatch.setattr(fading_draws, "compiled_draws_match_numpy", lambda: False)
     in_python = UAVSemComVector(3, "hybrid", cfg)
     assert not in_python._compiled_draws
     reset = in_python.reset(seed=9)
@@ -325,12 +325,12 @@ def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch)
 def test_uav_marl_train_gives_the_same_run_with_the_draws_in_python(tmp_path, monkeypatch):
     """`uav-marl train` with the draw check failing: the same metrics and episodes as with the compiled draws."""
     from trainers.cli import main as cli_main
-    from uav_marl import kernel
+    from uav_marl import fading_draws
 
     tiny = ["--steps", "48", "--set", "train.num_envs=3", "--set", "train.rollout_steps=16", "--set",
             "train.hidden_sizes=[8]", "--set", "max_time_s=2", "--quiet"]
     assert cli_main(["train", "--out", str(tmp_path / "compiled"), *tiny]) == 0
-    monkeypatch.setattr(kernel, "compiled_draws_match_numpy", lambda: False)
+    monkeypatch.setattr(fading_draws, "compiled_draws_match_numpy", lambda: False)
     assert cli_main(["train", "--out", str(tmp_path / "numpy"), *tiny]) == 0
     for name in ("episodes.csv", "metrics.csv"):
         header, *rows = (tmp_path / "compiled" / name).read_text().splitlines()

@@ -12,14 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from uav_marl import UAVSemComVector, kernel
+from uav_marl import UAVSemComVector
+from uav_marl.jit import MAX_THREADS
 
 THREADED_SCRIPT = r"""
 import copy
 import pickle
 import sys
 import numpy as np
-from uav_marl import EnvConfig, UAVSemComVector, kernel
+from uav_marl import EnvConfig, UAVSemComVector, fading_draws, kernel
 sys.path.insert(0, sys.argv[1])
 from test_kernel import random_actions
 
@@ -52,7 +53,7 @@ for layout, options, copies in cases:
         same(threaded.step(step), serial.step(step), f"{layout} slot {slot}")
     same(threaded.get_state(), serial.get_state(), f"{layout} state")
 assert len(kernel.step_copies_threaded.signatures) == 1
-assert len(kernel.draw_power_gain_blocks_threaded.signatures) == 1
+assert len(fading_draws.draw_power_gain_blocks_threaded.signatures) == 1
 print("threaded runs identical")
 """
 
@@ -69,9 +70,9 @@ def test_threaded_simulator_gives_the_numbers_of_one_thread():
     assert "threaded runs identical" in done.stdout
 
 
-@pytest.mark.parametrize("num_threads", [0, -1, 1.5, True, "2", kernel.MAX_THREADS + 1])
+@pytest.mark.parametrize("num_threads", [0, -1, 1.5, True, "2", MAX_THREADS + 1])
 def test_num_threads_outside_its_range_is_refused(num_threads):
-    with pytest.raises(ValueError, match=rf"num_threads: expected an integer in \[1, {kernel.MAX_THREADS}\]"):
+    with pytest.raises(ValueError, match=rf"num_threads: expected an integer in \[1, {MAX_THREADS}\]"):
         UAVSemComVector(4, num_threads=num_threads)
 
 

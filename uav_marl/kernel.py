@@ -8,26 +8,16 @@ move of eq. (18), the episode end, the next slot's CNR of eqs. (3), (4), (6), (7
 observations. ``uav_marl.physics`` stays the readable reference of every equation;
 ``tests/test_kernel.py`` checks that both give the same numbers.
 
-Randomness: each copy's Rician fading is drawn in blocks (``UAVSemComVector._refill_fading``) from
-the copy's own numpy generator by :func:`draw_power_gain_blocks`, which calls numba's
-``Generator.standard_normal`` (numpy's ziggurat on the same bit generator) in the order in which
-``physics.rician_power_gain`` takes the normals: the same numbers and generator states. That
-numba's normals are numpy's is checked once per process (:func:`compiled_draws_match_numpy`); where
-they are not, the simulator draws with numpy instead. The step kernels only read the block.
-
-Kernels are compiled on first use and cached on disk: in ``NUMBA_CACHE_DIR`` when it is set, else
-next to this file, else (read-only install) in numba's per-user cache directory; where no location
-is writable they are compiled again in every process.
+Randomness stays outside: the fading is drawn in blocks by :mod:`uav_marl.fading_draws` (or by
+numpy) and the step kernels only read the block. Compiled as :mod:`uav_marl.jit` says.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from collections import namedtuple
 
 import numba
-import numba.typed
 import numpy as np
 from llvmlite import ir
 from numba.core import types
@@ -35,6 +25,7 @@ from numba.extending import intrinsic
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
+from uav_marl.jit import compiled, compiled_inline, compiled_parallel
 from uav_marl.layout import PowerSource
 
 # The kernels' parameters, one record (a structured array of one element: numba types it once and
@@ -57,32 +48,11 @@ StepOutputs = namedtuple("StepOutputs", [
     "continuous_reward", "cnr", "obs_channel", "obs_continuous"])
 INV_LN2 = 1.0 / math.log(2.0)
 INV_LN10 = 1.0 / math.log(10.0)
-# Copies whose fading slot observe_copies asks the memory for ahead of use: the slots of 1024 copies
-# lie a block apart (15 KiB at N = 5, M = 3), beyond what the hardware prefetcher follows, and
-# waiting on them took a fifth of the step. 4 was the best of 2, 4 and 8 (benchmarked).
+# How many copies ahead observe_copies asks the memory for a copy's next fading slot: consecutive
+# copies' slots lie a whole block apart, beyond what the hardware prefetcher follows (the distance
+# is chosen in docs/performance.md).
 PREFETCH_COPIES_AHEAD = 4
 CACHE_LINE_BYTES = 64
-MAX_THREADS = numba.config.NUMBA_NUM_THREADS  # the size of numba's thread pool
-
-
-def _compiled(function, **options):
-    """numba.njit with the on-disk cache, or without it where numba finds no writable cache location."""
-    try:
-        return numba.njit(cache=True, **options)(function)
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(**options)(function)
-
-
-def _compiled_parallel(function):
-    """For the kernels whose numba.prange loops run on numba's threads."""
-    return _compiled(function, parallel=True)
-
-
-def _compiled_inline(function):
-    """For the small scalar helpers called inside the per-copy loops, inlined there by numba so that
-    no call is made per copy or per user. (Helpers that take arrays are called once per range of
-    copies instead: a call updates the reference count of every array it is passed, atomically.)"""
-    return _compiled(function, inline="always")
 
 
 def kernel_params(config: EnvConfig, power_source: PowerSource, cnr_obs_scale: float,
@@ -111,86 +81,6 @@ def kernel_params(config: EnvConfig, power_source: PowerSource, cnr_obs_scale: f
     return np.array([tuple(values[name] for name in PARAMS_DTYPE.names)], PARAMS_DTYPE)
 
 
-@_compiled_inline
-def _fill_power_gain(rng, los_amplitude, scatter_scale, values):
-    """|g|^2 of eq. (5) into the flat array ``values`` from the numpy Generator ``rng``: 2 normals a
-    value, all the x's before all the y's, the order in which physics.rician_power_gain takes them."""
-    for j in range(values.size):
-        x = rng.standard_normal() * scatter_scale + los_amplitude
-        values[j] = x * x
-    for j in range(values.size):
-        y = rng.standard_normal() * scatter_scale
-        values[j] = values[j] + y * y
-
-
-@_compiled
-def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
-    """Fill ``block`` (a C-contiguous float64 array of any shape) with |g|^2 drawn from the numpy
-    Generator ``rng``: the numbers, and the generator state after, of
-    ``physics.rician_power_gain(rng, block.shape, K)`` wherever ``compiled_draws_match_numpy()``.
-
-    los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
-    """
-    _fill_power_gain(rng, los_amplitude, scatter_scale, block.reshape(-1))
-
-
-@_compiled
-def draw_power_gain_blocks(rngs, copies, first, end, los_amplitude, scatter_scale, fading):
-    """draw_power_gain_block for copies ``copies[first:end]``: ``fading[c]`` from ``rngs[c]`` (a
-    ``generator_list``), in one call (passing a Generator to a compiled function costs more than
-    drawing a block).
-
-    copies: (K,) distinct int copy indices. fading: (B, S, N, M) C-contiguous blocks (rows of
-    ``copies[first:end]`` written).
-    """
-    for j in range(first, end):
-        copy = copies[j]
-        _fill_power_gain(rngs[copy], los_amplitude, scatter_scale, fading[copy].reshape(-1))
-
-
-@_compiled_parallel
-def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, scatter_scale, fading):
-    """draw_power_gain_blocks for all of ``copies``, split into ``num_ranges`` ranges drawn side by
-    side on numba's threads; each copy from its own generator, so the numbers are those of one thread."""
-    count = copies.shape[0]
-    for part in numba.prange(num_ranges):
-        draw_power_gain_blocks(rngs, copies, part * count // num_ranges, (part + 1) * count // num_ranges,
-                               los_amplitude, scatter_scale, fading)
-
-
-def generator_list(rngs: list[np.random.Generator]) -> numba.typed.List:
-    """The generators as the numba list that draw_power_gain_blocks takes (it refers to the same
-    generators: drawing advances them)."""
-    return numba.typed.List(rngs)
-
-
-# Probe draws of compiled_draws_match_numpy: (seed, block shape, K), 0.1M normals in all, so that
-# the ziggurat's wedge and tail branches are met as well as its common path.
-DRAW_PROBES = ((0, (128, 5, 3), 10.0), (1, (64, 16, 16), 0.0), (2, (1, 1, 1), 1e4), (3, (512, 8, 8), 3.0))
-
-
-@functools.cache
-def compiled_draws_match_numpy() -> bool:
-    """Whether numba's ``Generator.standard_normal`` gives numpy's numbers here, checked once per
-    process on probe draws: the compiled fading draws rest on it (numba follows numpy's ziggurat on
-    the same bit generator, which numpy may change in a feature release). Where it does not, the
-    simulator draws the fading with numpy in Python (``physics.rician_power_gain``), the same numbers."""
-    return draws_match_reference(DRAW_PROBES)
-
-
-def draws_match_reference(probes: tuple[tuple[int, tuple[int, ...], float], ...]) -> bool:
-    """Whether draw_power_gain_block gives physics.rician_power_gain's blocks and leaves the generator
-    in the same state, for each (seed, shape, K) of ``probes``."""
-    for seed, shape, k_factor in probes:
-        compiled, reference = np.random.default_rng(seed), np.random.default_rng(seed)
-        block = np.empty(shape)
-        draw_power_gain_block(compiled, *physics.rician_amplitudes(k_factor), block)
-        if (not np.array_equal(block, physics.rician_power_gain(reference, shape, k_factor))
-                or compiled.bit_generator.state != reference.bit_generator.state):
-            return False
-    return True
-
-
 @intrinsic
 def _prefetch(typingctx, address):
     """LLVM's prefetch hint (read, keep in all cache levels) for the byte at ``address``: no effect
@@ -205,7 +95,7 @@ def _prefetch(typingctx, address):
     return types.void(types.uintp), codegen
 
 
-@_compiled_inline
+@compiled_inline
 def _prefetch_slot(gains_address, decibels_address, offset_bytes, slot_bytes):
     """Prefetch one slot of a copy's fading block and of its dB block (byte offset into both)."""
     for line in range(0, slot_bytes + CACHE_LINE_BYTES - 1, CACHE_LINE_BYTES):
@@ -213,13 +103,13 @@ def _prefetch_slot(gains_address, decibels_address, offset_bytes, slot_bytes):
         _prefetch(decibels_address + offset_bytes + line)
 
 
-@_compiled_inline
+@compiled_inline
 def _decoded_before(power_a: float, received_a: float, power_b: float, received_b: float) -> bool:
     """SIC order of eq. (8): higher transmit power first, then higher received power (then lower index)."""
     return power_a > power_b or (power_a == power_b and received_a > received_b)
 
 
-@_compiled
+@compiled
 def _noma_sinr_of_copies(first, end, power_w, received, channel, num_channels, sinr):
     """eq. (8) for copies first..end-1: gamma_n = p_n Gamma_n / (1 + sum of p_i Gamma_i over the users
     i of n's channel decoded after n). Per copy, the users are bucketed by channel (index order kept),
@@ -262,7 +152,7 @@ def _noma_sinr_of_copies(first, end, power_w, received, channel, num_channels, s
             lo = hi
 
 
-@_compiled
+@compiled
 def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, remaining_bits, step_count, params,
                    cnr, obs_channel, obs_continuous):
     """The CNR of copies ``copies`` at the UAV's position from the next slot of their fading block,
@@ -289,8 +179,6 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
     data_bits, height_sq_m2, ref_gain = p.data_bits, p.height_sq_m2, p.ref_gain
     neg_half_path_loss_exponent, inv_noise_power = p.neg_half_path_loss_exponent, p.inv_noise_power
     cnr_db_at_1m, cnr_obs_scale, cnr_obs_offset = p.cnr_db_at_1m, p.cnr_obs_scale, p.cnr_obs_offset
-    max_steps, two_over_area = p.max_steps, p.two_over_area
-    observes_time, observes_positions = p.observes_time, p.observes_positions
     slot_bytes = num_users * num_channels * fading.itemsize
     block_bytes = fading.shape[1] * slot_bytes
     gains_address, decibels_address = fading.ctypes.data, fading_db.ctypes.data
@@ -321,14 +209,28 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
                 obs_channel[b, k] = min(max(value, -1.0), 1.0)
                 obs_continuous[b, k] = obs_channel[b, k]
                 k += 1
+    _observe_positions_and_time(copies, uav_xy_m, users_xy_m, step_count, params, num_users * (1 + num_channels),
+                                obs_channel, obs_continuous)
+
+
+@compiled
+def _observe_positions_and_time(copies, uav_xy_m, users_xy_m, step_count, params, start, obs_channel,
+                                obs_continuous):
+    """The observation entries from ``start`` on of copies ``copies``: t / T_max (when observed),
+    and the continuous agent's UAV (and user) positions 2 x / L - 1."""
+    p = params[0]
+    max_steps, two_over_area = p.max_steps, p.two_over_area
+    observes_time, observes_positions = p.observes_time, p.observes_positions
+    for i in range(copies.shape[0]):
+        b = copies[i]
         elapsed = step_count[b] / max_steps
         if observes_time:
-            obs_channel[b, k] = elapsed
+            obs_channel[b, start] = elapsed
         for axis in range(2):
-            obs_continuous[b, k + axis] = uav_xy_m[b, axis] * two_over_area - 1.0
-        k += 2
+            obs_continuous[b, start + axis] = uav_xy_m[b, axis] * two_over_area - 1.0
+        k = start + 2
         if observes_positions:
-            for n in range(num_users):
+            for n in range(users_xy_m.shape[1]):
                 for axis in range(2):
                     obs_continuous[b, k] = users_xy_m[b, n, axis] * two_over_area - 1.0
                     k += 1
@@ -336,7 +238,7 @@ def observe_copies(copies, fading, fading_db, fading_pos, uav_xy_m, users_xy_m, 
             obs_continuous[b, k] = elapsed
 
 
-@_compiled
+@compiled
 def actions_valid(channel_action, continuous_action, power_action, num_channels):
     """Whether every channel lies in 0..M and every continuous value is finite (what decode_actions
     checks beyond shapes and dtypes); C-contiguous arrays as in step_copies. Branch-free, so that
@@ -351,7 +253,7 @@ def actions_valid(channel_action, continuous_action, power_action, num_channels)
     return invalid == 0
 
 
-@_compiled
+@compiled
 def _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size):
     """The StepOutputs that step_copies returns, allocated (channel zeroed: unscheduled unless set)."""
     shape = (num_copies, num_users)
@@ -366,35 +268,34 @@ def _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_s
         obs_continuous=np.empty((num_copies, obs_continuous_size), np.float32))
 
 
-@_compiled
+@compiled
 def _step_copy_range(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
                      remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs, received, sinr):
     """Copies first..end-1 of step_copies, written into ``outputs`` (a StepOutputs); received
     and sinr: (B, N) scratch, rows first..end-1 used. Every copy is computed alone, so splitting the
-    copies into ranges changes no number. Each part is a loop over the range, and the helpers are
+    copies into ranges changes no number. Each part is a loop over the range, and the parts are
     called once per range, not per copy: a call updates the reference count of each array it is
-    passed with atomic instructions, which took a quarter of the step's time when the helpers were
-    called per copy."""
-    used_channel, power_w, eta, rate_bps = outputs.channel, outputs.power_w, outputs.eta, outputs.rate_bps
-    delivered_bits, remaining_after, quality = outputs.delivered_bits, outputs.remaining_bits, outputs.quality
-    energy_j, user_utility, utility_weight = outputs.energy_j, outputs.user_utility, outputs.utility_weight
-    uav_after, out_of_area = outputs.uav_xy_m, outputs.out_of_area
-    terminated, truncated = outputs.terminated, outputs.truncated
-    channel_reward, continuous_reward = outputs.channel_reward, outputs.continuous_reward
+    passed with atomic instructions, which costs more than a copy's work."""
+    _map_actions(first, end, channel_action, continuous_action, power_action, cnr, remaining_bits, params, outputs,
+                 received)
+    _noma_sinr_of_copies(first, end, outputs.power_w, received, outputs.channel, cnr.shape[2], sinr)
+    _deliver_and_reward(first, end, continuous_action, uav_xy_m, remaining_bits, step_count, params, outputs, sinr)
+    observe_copies(np.arange(first, end), fading, fading_db, fading_pos, outputs.uav_xy_m, users_xy_m,
+                   outputs.remaining_bits, step_count, params, outputs.cnr, outputs.obs_channel, outputs.obs_continuous)
+
+
+@compiled
+def _map_actions(first, end, channel_action, continuous_action, power_action, cnr, remaining_bits, params, outputs,
+                 received):
+    """Copies first..end-1: the actions in [-1, 1] mapped as decode_actions maps them (eta in
+    [eta_min, 1], p in [0, P_max] from the layout's power source), the channel each user transmits
+    on, and its received power p Gamma (``received``, (B, N))."""
+    used_channel, power_w, eta = outputs.channel, outputs.power_w, outputs.eta
     num_users = channel_action.shape[1]
-    num_channels = cnr.shape[2]
     # Parameters in locals, as in observe_copies.
     p = params[0]
-    power_source = p.power_source
-    eta_min, eta_span, max_power_w = p.eta_min, p.eta_span, p.max_power_w
-    bandwidth_hz, slot_s, inv_data_bits = p.bandwidth_hz, p.slot_s, p.inv_data_bits
-    w1, w2, w3, w4 = p.quality_w1, p.quality_w2, p.quality_w3, p.quality_w4
-    energy_at_full_scale_j, per_bit_utility = p.energy_at_full_scale_j, p.per_bit_utility
-    quality_weight, energy_weight = p.quality_weight, p.energy_weight
-    max_move_m, area_size_m, max_steps = p.max_move_m, p.area_size_m, p.max_steps
-    time_reward, fail_penalty, out_of_area_penalty = p.time_reward, p.fail_penalty, p.out_of_area_penalty
+    power_source, eta_min, eta_span, max_power_w = p.power_source, p.eta_min, p.eta_span, p.max_power_w
     for b in range(first, end):
-        # Action mapping (decode_actions): [-1, 1] -> eta in [eta_min, 1], p in [0, P_max], move in m.
         for n in range(num_users):
             unit_eta = min(max(continuous_action[b, n], -1.0), 1.0)
             eta[b, n] = eta_min + 0.5 * (unit_eta + 1.0) * eta_span
@@ -410,7 +311,23 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
                 used_channel[b, n] = channel_action[b, n]
             c = used_channel[b, n]
             received[b, n] = power_w[b, n] * cnr[b, n, c - 1] if c > 0 else 0.0
-    _noma_sinr_of_copies(first, end, power_w, received, used_channel, num_channels, sinr)
+
+
+@compiled
+def _deliver_and_reward(first, end, continuous_action, uav_xy_m, remaining_bits, step_count, params, outputs, sinr):
+    """Copies first..end-1, from their SINR ((B, N) ``sinr``): rates, delivery, utility, the UAV move,
+    the episode end (step_count incremented) and the rewards, into ``outputs``."""
+    rate_bps, delivered_bits, remaining_after = outputs.rate_bps, outputs.delivered_bits, outputs.remaining_bits
+    eta, quality, energy_j = outputs.eta, outputs.quality, outputs.energy_j
+    user_utility, utility_weight = outputs.user_utility, outputs.utility_weight
+    num_users = sinr.shape[1]
+    p = params[0]  # parameters in locals, as in observe_copies
+    bandwidth_hz, slot_s, inv_data_bits = p.bandwidth_hz, p.slot_s, p.inv_data_bits
+    w1, w2, w3, w4 = p.quality_w1, p.quality_w2, p.quality_w3, p.quality_w4
+    energy_at_full_scale_j, per_bit_utility = p.energy_at_full_scale_j, p.per_bit_utility
+    quality_weight, energy_weight = p.quality_weight, p.energy_weight
+    max_move_m, area_size_m, max_steps = p.max_move_m, p.area_size_m, p.max_steps
+    time_reward, fail_penalty, out_of_area_penalty = p.time_reward, p.fail_penalty, p.out_of_area_penalty
     for b in range(first, end):
         utility = 0.0
         all_delivered = True
@@ -434,19 +351,17 @@ def _step_copy_range(first, end, channel_action, continuous_action, power_action
             unit_move = min(max(continuous_action[b, continuous_action.shape[1] - 2 + axis], -1.0), 1.0)
             target = uav_xy_m[b, axis] + unit_move * max_move_m
             leaves = leaves or target < 0.0 or target > area_size_m
-            uav_after[b, axis] = min(max(target, 0.0), area_size_m)
-        out_of_area[b] = leaves
+            outputs.uav_xy_m[b, axis] = min(max(target, 0.0), area_size_m)
+        outputs.out_of_area[b] = leaves
         step_count[b] += 1
-        terminated[b] = all_delivered
-        truncated[b] = not all_delivered and step_count[b] >= max_steps
+        outputs.terminated[b] = all_delivered
+        outputs.truncated[b] = not all_delivered and step_count[b] >= max_steps
         # eqs. (16), (19): time cost + utility, r_fail when T_max ends the mission with data left.
-        channel_reward[b] = time_reward + utility + fail_penalty * truncated[b]
-        continuous_reward[b] = channel_reward[b] + out_of_area_penalty * leaves
-    observe_copies(np.arange(first, end), fading, fading_db, fading_pos, uav_after, users_xy_m, remaining_after,
-                   step_count, params, outputs.cnr, outputs.obs_channel, outputs.obs_continuous)
+        outputs.channel_reward[b] = time_reward + utility + fail_penalty * outputs.truncated[b]
+        outputs.continuous_reward[b] = outputs.channel_reward[b] + out_of_area_penalty * leaves
 
 
-@_compiled
+@compiled
 def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m, remaining_bits,
                 step_count, fading, fading_db, fading_pos, params, obs_channel_size, obs_continuous_size):
     """One slot of every copy (the dynamics of uav_marl.env's spec) for actions that passed actions_valid.
@@ -477,7 +392,7 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
     return outputs
 
 
-@_compiled_parallel
+@compiled_parallel
 def step_copies_threaded(num_ranges, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
                          remaining_bits, step_count, fading, fading_db, fading_pos, params, obs_channel_size,
                          obs_continuous_size):
@@ -496,7 +411,7 @@ def step_copies_threaded(num_ranges, channel_action, continuous_action, power_ac
     return outputs
 
 
-@_compiled
+@compiled
 def _step_copy_range_of_arrays(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
                                remaining_bits, step_count, fading, fading_db, fading_pos, params, output_arrays,
                                received, sinr):

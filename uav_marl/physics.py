@@ -24,6 +24,7 @@ __all__ = [
     "reconstruction_quality",
     "computation_energy_j",
     "model_scale_utility",
+    "semantic_utility",
     "optimal_model_scale",
 ]
 

@@ -1,9 +1,12 @@
 """Batched simulator: B copies of the system stepped in one call, with per-copy autoreset.
 
-The dynamics are written once, here, over arrays with a leading batch axis. The PettingZoo
-``ParallelEnv`` (:mod:`uav_marl.env`) is the B = 1 view of this class, so the two can never drift
-apart. Trainers use this class directly: each agent's observations, rewards and actions are arrays
-of shape ``(B, ...)``.
+This class holds the state of every copy (arrays with a leading batch axis), its spaces and its
+randomness; the dynamics are written twice, by design: readably in numpy with the functions of
+:mod:`uav_marl.physics` (:mod:`uav_marl.reference_engine`) and compiled in :mod:`uav_marl.kernel`,
+the default, which tests/test_kernel.py checks against the first. The PettingZoo ``ParallelEnv``
+(:mod:`uav_marl.env`) is the B = 1 view of this class, so the two can never drift apart. Trainers
+use this class directly: each agent's observations, rewards and actions are arrays of shape
+``(B, ...)``.
 
 Randomness: copy ``i`` owns its own ``numpy.random.Generator``; ``reset(seed=s)`` seeds copy ``i``
 with ``s + i`` (the Gymnasium vector-env convention), so copy ``i`` of a batch follows exactly the
@@ -24,19 +27,15 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from uav_marl import kernel, physics
-from uav_marl.actions import (
-    CHANNEL_AGENT,
-    CONTINUOUS_AGENT,
-    POWER_AGENT,
-    eta_from_action,
-    joint_channel_indices,
-    move_from_action,
-    power_from_action,
-)
+from uav_marl import fading_draws, kernel, physics
+from uav_marl.action_decoding import ActionDecoding
+from uav_marl.actions import CHANNEL_AGENT, CONTINUOUS_AGENT, POWER_AGENT
 from uav_marl.config import EnvConfig, from_mapping
 from uav_marl.curriculum import check_data_fraction
-from uav_marl.layout import LAYOUTS_BY_NAME, Layout, PowerSource, layout_named
+from uav_marl.jit import MAX_THREADS
+from uav_marl.layout import LAYOUTS_BY_NAME, layout_named
+from uav_marl.reference_engine import ReferenceEngine
+from uav_marl.spaces import build_spaces, fixed_user_positions, observation_sizes
 
 # Each layout's agents, by layout name (what the command lines and trainers choose from).
 LAYOUTS: dict[str, tuple[str, ...]] = {name: layout.agents for name, layout in LAYOUTS_BY_NAME.items()}
@@ -58,48 +57,27 @@ def _is_integer(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
-def observation_sizes(config: EnvConfig) -> dict[str, int]:
-    """Length of each agent's observation vector and of the global state."""
-    n, m = config.num_users, config.num_channels
-    time = int(config.observe_time)
-    positions = 2 * n if config.observes_positions else 0
-    return {
-        CHANNEL_AGENT: n + n * m + time,
-        CONTINUOUS_AGENT: n + n * m + 2 + positions + time,
-        POWER_AGENT: n + n * m + 2 + positions + time,
-        "state": n + n * m + 2 + 2 * n + 1,
-    }
+def _checked_arguments(num_envs: Any, config: EnvConfig | Mapping | None, engine: str, num_threads: Any) -> EnvConfig:
+    """The simulator's EnvConfig, after checking every argument (ValueError or TypeError naming it)."""
+    if not _is_integer(num_envs) or num_envs < 1:
+        raise ValueError(f"num_envs: expected an integer in [1, inf), got {num_envs!r}")
+    if engine not in ENGINES:
+        raise ValueError(f"engine: {engine!r} is not allowed; expected one of {', '.join(ENGINES)}")
+    if not _is_integer(num_threads) or not 1 <= num_threads <= MAX_THREADS:
+        raise ValueError(f"num_threads: expected an integer in [1, {MAX_THREADS}] (numba's "
+                         f"NUMBA_NUM_THREADS), got {num_threads!r}")
+    if num_threads > 1 and engine != "kernel":
+        raise ValueError(f"num_threads: the {engine!r} engine runs on 1 thread, got {num_threads}; threads "
+                         f"need engine='kernel'")
+    if isinstance(config, Mapping):  # as the ParallelEnv takes it: EnvConfig fields, validated
+        return from_mapping(EnvConfig, config)
+    if config is not None and not isinstance(config, EnvConfig):
+        raise TypeError(f"config: expected an EnvConfig, a mapping of its fields or None, got "
+                        f"{type(config).__name__}")
+    return config if config is not None else EnvConfig()
 
 
-def build_spaces(config: EnvConfig, layout: Layout) -> tuple[dict[str, spaces.Space], dict[str, spaces.Space],
-                                                             spaces.Box]:
-    """Observation spaces, action spaces (per agent) and the state space, built once per env."""
-    n, m = config.num_users, config.num_channels
-    sizes = observation_sizes(config)
-    obs_spaces: dict[str, spaces.Space] = {}
-    act_spaces: dict[str, spaces.Space] = {}
-    for agent in layout.agents:
-        obs_spaces[agent] = spaces.Box(-1.0, 1.0, (sizes[agent],), np.float32)
-    if config.channel_action == "joint":
-        act_spaces[CHANNEL_AGENT] = spaces.Discrete((m + 1) ** n)
-    else:
-        act_spaces[CHANNEL_AGENT] = spaces.MultiDiscrete(np.full(n, m + 1, dtype=np.int64))
-    act_spaces[CONTINUOUS_AGENT] = spaces.Box(-1.0, 1.0, (layout.continuous_action_size(n),), np.float32)
-    if layout.has_power_agent:
-        act_spaces[POWER_AGENT] = spaces.Box(-1.0, 1.0, (n,), np.float32)
-    state_space = spaces.Box(-1.0, 1.0, (sizes["state"],), np.float32)
-    return obs_spaces, act_spaces, state_space
-
-
-def fixed_user_positions(config: EnvConfig) -> np.ndarray:
-    """(N, 2) user positions in m: the explicit ones, or a uniform draw from ``placement_seed``."""
-    if config.user_positions_m is not None:
-        return np.asarray(config.user_positions_m, dtype=np.float64)
-    rng = np.random.default_rng(config.placement_seed)
-    return rng.uniform(0.0, config.area_size_m, size=(config.num_users, 2))
-
-
-class UAVSemComVector:
+class UAVSemComVector(ActionDecoding, ReferenceEngine):
     """B copies of the UAV semantic-communication system (see :class:`uav_marl.env.UAVSemComEnv`
     for the full spec of agents, actions, observations and rewards).
 
@@ -121,29 +99,14 @@ class UAVSemComVector:
             threading layer sets the limits: with its ``omp`` layer (GNU OpenMP, what a pip install
             on Linux uses without TBB) a process forked after a threaded step is terminated by numba
             if it steps threaded (use the spawn start method there, or ``NUMBA_THREADING_LAYER=tbb``;
-            ``workqueue`` forks safely but was slower than one thread here).
+            ``workqueue`` forks safely, but see docs/performance.md for what it gains).
     """
 
     def __init__(self, num_envs: int = 1, layout: str = "hybrid", config: EnvConfig | Mapping | None = None,
                  autoreset: bool = True, engine: str = "kernel", num_threads: int = 1) -> None:
-        if not _is_integer(num_envs) or num_envs < 1:
-            raise ValueError(f"num_envs: expected an integer in [1, inf), got {num_envs!r}")
-        if engine not in ENGINES:
-            raise ValueError(f"engine: {engine!r} is not allowed; expected one of {', '.join(ENGINES)}")
-        if not _is_integer(num_threads) or not 1 <= num_threads <= kernel.MAX_THREADS:
-            raise ValueError(f"num_threads: expected an integer in [1, {kernel.MAX_THREADS}] (numba's "
-                             f"NUMBA_NUM_THREADS), got {num_threads!r}")
-        if num_threads > 1 and engine != "kernel":
-            raise ValueError(f"num_threads: the {engine!r} engine runs on 1 thread, got {num_threads}; threads "
-                             f"need engine='kernel'")
+        self.config = _checked_arguments(num_envs, config, engine, num_threads)
         self.engine = engine
         self.num_threads = int(num_threads)
-        if isinstance(config, Mapping):  # as the ParallelEnv takes it: EnvConfig fields, validated
-            config = from_mapping(EnvConfig, config)
-        elif config is not None and not isinstance(config, EnvConfig):
-            raise TypeError(f"config: expected an EnvConfig, a mapping of its fields or None, got "
-                            f"{type(config).__name__}")
-        self.config = config if config is not None else EnvConfig()
         self.full_data_bits = self.config.data_bits  # what data_fraction 1 means (set_data_bits changes config)
         self.layout_spec = layout_named(layout)
         self.layout = layout
@@ -174,9 +137,9 @@ class UAVSemComVector:
         self.step_count = np.zeros(b, dtype=np.int64)
         self.cnr = np.zeros((b, n, self._m))
         self._rngs: list[np.random.Generator] = []
-        self._generator_list: Any = None  # kernel.generator_list(self._rngs), built by the first batched draw
+        self._generator_list: Any = None  # fading_draws.generator_list(self._rngs), built by a batched draw
         # The kernel engine draws the fading in numba where numba's normals are numpy's (else with numpy).
-        self._compiled_draws = engine == "kernel" and kernel.compiled_draws_match_numpy()
+        self._compiled_draws = engine == "kernel" and fading_draws.compiled_draws_match_numpy()
         self._fading_slots = fading_block_slots(n, self._m)
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
@@ -310,22 +273,22 @@ class UAVSemComVector:
 
     def _draw_fading_blocks(self, spent: np.ndarray) -> None:
         """New fading blocks for copies ``spent``, each from its own generator: the numbers of
-        physics.rician_power_gain, drawn by it or by the kernel's compiled draws."""
-        los_amplitude, scatter_scale = self._los_amplitude, self._scatter_scale
+        physics.rician_power_gain, drawn by it or by the compiled draws of uav_marl.fading_draws."""
+        amplitudes = self._los_amplitude, self._scatter_scale
         if not self._compiled_draws:
             for i in spent:
                 self._fading[i] = physics.rician_power_gain(self._rngs[i], self._fading[i].shape, self.config.rician_k)
         elif len(spent) == 1:  # the ParallelEnv's refill: no numba list needed
-            kernel.draw_power_gain_block(self._rngs[spent[0]], los_amplitude, scatter_scale, self._fading[spent[0]])
+            fading_draws.draw_power_gain_block(self._rngs[spent[0]], *amplitudes, self._fading[spent[0]])
         else:
             if self._generator_list is None:
-                self._generator_list = kernel.generator_list(self._rngs)
+                self._generator_list = fading_draws.generator_list(self._rngs)
             if self.num_threads > 1:
-                kernel.draw_power_gain_blocks_threaded(self.num_threads, self._generator_list, spent, los_amplitude,
-                                                       scatter_scale, self._fading)
+                fading_draws.draw_power_gain_blocks_threaded(self.num_threads, self._generator_list, spent,
+                                                             *amplitudes, self._fading)
             else:
-                kernel.draw_power_gain_blocks(self._generator_list, spent, 0, len(spent), los_amplitude,
-                                              scatter_scale, self._fading)
+                fading_draws.draw_power_gain_blocks(self._generator_list, spent, 0, len(spent), *amplitudes,
+                                                    self._fading)
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
         """10 log10 of the fading blocks of copies ``idx``, for the kernel's observations: numpy's
@@ -337,102 +300,6 @@ class UAVSemComVector:
                 block_db = self._fading_db[i]
                 np.log10(self._fading[i], out=block_db)
                 np.multiply(block_db, 10.0, out=block_db)
-
-    def _draw_cnr(self, idx: np.ndarray) -> None:
-        """Next slot's fading for copies ``idx`` (refilled) and their CNR at the current UAV position."""
-        positions = self._fading_pos[idx]
-        power_gain = self._fading[idx, positions]
-        self._fading_pos[idx] = positions + 1
-        cfg = self.config
-        dist = physics.distance_m(self.uav_xy_m[idx], self.users_xy_m[idx], cfg.uav_height_m)
-        beta = physics.large_scale_gain(dist, cfg.ref_gain, cfg.path_loss_exponent)
-        # eqs. (3), (7): Gamma = beta |g|^2 / sigma^2, |g|^2 drawn by rician_power_gain.
-        cnr = beta[..., None] * power_gain * (1.0 / cfg.noise_power_w)
-        if idx is self._all:
-            self.cnr = cnr  # a fresh array: infos may keep the previous one without a copy
-        else:
-            self.cnr = self.cnr.copy()
-            self.cnr[idx] = cnr
-
-    # Actions -----------------------------------------------------------------------------------
-    def decode_actions(self, actions: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        """Validate normalised actions and map them to physical values (B, ...) arrays.
-
-        Returns a dict with ``channel`` (B, N) ints 0..M, ``eta`` (B, N), ``power_w`` (B, N) and
-        ``move_m`` (B, 2). Continuous values outside [-1, 1] are clipped; NaN/inf, a wrong shape, a
-        missing or unknown agent, or a channel index outside 0..M raise ValueError.
-        """
-        unknown = sorted(set(actions) - set(self.agents))
-        if unknown:
-            raise ValueError(f"actions: unknown agent(s) {unknown}; agents are {list(self.agents)}")
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
-            raise ValueError(f"actions: missing action for agent(s) {missing}")
-        cfg, b, n = self.config, self.num_envs, self._n
-        channel = self._decode_channel(actions[CHANNEL_AGENT])
-        cont = self._continuous(CONTINUOUS_AGENT, actions[CONTINUOUS_AGENT])
-        layout = self.layout_spec
-        eta = eta_from_action(cont[:, layout.eta_entries(n)], cfg.eta_min)
-        move = move_from_action(cont[:, layout.move_entries(n)], cfg.max_move_m)
-        if layout.power_source == PowerSource.CONTINUOUS_ACTION:
-            power = power_from_action(cont[:, layout.power_entries(n)[CONTINUOUS_AGENT]], cfg.max_power_w)
-        elif layout.power_source == PowerSource.POWER_AGENT:
-            power = power_from_action(self._continuous(POWER_AGENT, actions[POWER_AGENT]), cfg.max_power_w)
-        else:  # Equal Power benchmark: every user at P_max.
-            power = np.full((b, n), cfg.max_power_w)
-        return {"channel": channel, "eta": eta, "power_w": power, "move_m": move}
-
-    def _batched(self, agent: str, action: Any, single_shape: tuple[int, ...]) -> np.ndarray:
-        if action is None:
-            raise ValueError(f"{agent}: action is None; expected an array of shape {single_shape} per copy")
-        try:
-            arr = np.asarray(action)
-        except ValueError:  # nested sequences of unequal lengths
-            raise ValueError(f"{agent}: action is a ragged sequence; expected an array of shape {single_shape} "
-                             f"per copy") from None
-        if arr.shape == single_shape and self.num_envs == 1:
-            arr = arr[None]
-        if arr.shape != (self.num_envs, *single_shape):
-            raise ValueError(f"{agent}: action has shape {arr.shape}; expected {single_shape} per copy "
-                             f"({(self.num_envs, *single_shape)} for {self.num_envs} copies)")
-        if arr.dtype.kind not in "biuf":
-            raise ValueError(f"{agent}: action must be numeric, got dtype {arr.dtype}")
-        return arr
-
-    @staticmethod
-    def _require_finite(agent: str, arr: np.ndarray) -> None:
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-            where = np.argwhere(~np.isfinite(arr))[0]
-            raise ValueError(f"{agent}: action index {tuple(int(i) for i in where[1:])} is "
-                             f"{arr[tuple(where)]} (copy {int(where[0])}); NaN and inf are not allowed")
-
-    def _continuous(self, agent: str, action: Any) -> np.ndarray:
-        space = self._act_spaces[agent]
-        arr = self._batched(agent, action, space.shape)
-        self._require_finite(agent, arr)
-        # np.minimum/maximum: np.clip's Python wrapper costs more than the work at small B.
-        return np.minimum(np.maximum(arr.astype(np.float64, copy=False), -1.0), 1.0)
-
-    def _decode_channel(self, action: Any) -> np.ndarray:
-        space = self._act_spaces[CHANNEL_AGENT]
-        n, m = self._n, self._m
-        arr = self._batched(CHANNEL_AGENT, action, space.shape)
-        self._require_finite(CHANNEL_AGENT, arr)
-        if arr.dtype.kind == "f" and np.any(arr != np.round(arr)):
-            where = np.argwhere(arr != np.round(arr))[0]
-            raise ValueError(f"{CHANNEL_AGENT}: action index {tuple(int(i) for i in where[1:])} is "
-                             f"{arr[tuple(where)]}; channel actions must be integers")
-        # Ranges are checked before the cast to int64, which would wrap 1e30 or a large uint64.
-        if isinstance(space, spaces.Discrete):
-            if np.any((arr < 0) | (arr >= space.n)):
-                raise ValueError(f"{CHANNEL_AGENT}: joint channel code must lie in [0, {space.n - 1}]")
-            return joint_channel_indices(arr.astype(np.int64), n, m)
-        bad = (arr < 0) | (arr > m)
-        if bad.any():
-            where = np.argwhere(bad)[0]
-            raise ValueError(f"{CHANNEL_AGENT}: action index {int(where[1])} is {arr[tuple(where)].item():g}; "
-                             f"allowed channels are 0..{m} (0 = not scheduled)")
-        return arr.astype(np.int64)
 
     # Dynamics ----------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray],
@@ -515,73 +382,8 @@ class UAVSemComVector:
         self.decode_actions(actions)
         raise AssertionError("the compiled step refused actions that decode_actions accepts")
 
-    def _advance_reference(self, actions: Mapping[str, Any]) -> kernel.StepOutputs:
-        """One slot with the numpy functions of uav_marl.physics: updates the state and returns the
-        slot's outputs, as kernel.step_copies does."""
-        cfg = self.config
-        decoded = self.decode_actions(actions)
-        remaining = self.remaining_bits
-        # Users that have finished no longer transmit (they would only add interference).
-        channel = np.where(remaining > 0.0, decoded["channel"], 0)
-        sinr = physics.noma_sinr(decoded["power_w"], self.cnr, channel)
-        rate = physics.rate_bps(sinr, cfg.bandwidth_hz)
-        delivered = np.minimum(rate * cfg.slot_s, remaining)
-        self.remaining_bits = remaining = remaining - delivered
-        eta = decoded["eta"]
-        quality = physics.reconstruction_quality(eta, self._weights)
-        energy = physics.computation_energy_j(eta, *cfg.energy_args)
-        per_user_utility = physics.semantic_utility(quality, energy, cfg.quality_weight)
-        if cfg.utility_reward == "per_bit":
-            utility_weight = delivered * (1.0 / cfg.data_bits)
-        else:  # literal eq. (14): the whole utility every slot.
-            utility_weight = np.ones_like(per_user_utility)
-        utility = np.add.reduce(utility_weight * per_user_utility, axis=-1)
-        target = self.uav_xy_m + decoded["move_m"]
-        out_of_area = np.logical_or.reduce((target < 0.0) | (target > cfg.area_size_m), axis=-1)
-        self.uav_xy_m = np.minimum(np.maximum(target, 0.0), cfg.area_size_m)
-        self.step_count += 1
-        terminated = np.logical_and.reduce(remaining <= 0.0, axis=-1)
-        truncated = ~terminated & (self.step_count >= self._max_steps)
-        channel_reward = -cfg.time_penalty_per_s * cfg.slot_s + utility + cfg.fail_penalty * truncated
-        continuous_reward = channel_reward + cfg.out_of_area_penalty * out_of_area
-        self._refill_fading(self._all)
-        self._draw_cnr(self._all)
-        obs_channel, obs_continuous = self._observation_arrays()
-        return kernel.StepOutputs(
-            channel=channel, power_w=decoded["power_w"], eta=eta, rate_bps=rate, delivered_bits=delivered,
-            remaining_bits=remaining, quality=quality, energy_j=energy, user_utility=per_user_utility,
-            utility_weight=utility_weight, uav_xy_m=self.uav_xy_m, out_of_area=out_of_area, terminated=terminated,
-            truncated=truncated, channel_reward=channel_reward, continuous_reward=continuous_reward, cnr=self.cnr,
-            obs_channel=obs_channel, obs_continuous=obs_continuous)
-
-    # Observations ------------------------------------------------------------------------------
-    def _features(self) -> tuple[np.ndarray, ...]:
-        cfg = self.config
-        b = self.num_envs
-        residual = self.remaining_bits / cfg.data_bits
-        cnr_db = 10.0 * np.log10(np.maximum(self.cnr, 1e-300))
-        cnr_obs = np.minimum(np.maximum(self._cnr_scale * cnr_db + self._cnr_offset, -1.0), 1.0).reshape(b, -1)
-        uav = self.uav_xy_m * (2.0 / cfg.area_size_m) - 1.0
-        users = (self.users_xy_m * (2.0 / cfg.area_size_m) - 1.0).reshape(b, -1)
-        time = (self.step_count / self._max_steps)[:, None]
-        return residual, cnr_obs, uav, users, time
-
     def _observations(self) -> dict[str, np.ndarray]:
         return self._observation_dict(*self._observation_arrays())
-
-    def _observation_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """The float32 observations of the channel agent and of the continuous agent, from the state."""
-        cfg = self.config
-        residual, cnr_obs, uav, users, time = self._features()
-        channel_parts = [residual, cnr_obs]
-        cont_parts = [residual, cnr_obs, uav]
-        if cfg.observes_positions:
-            cont_parts.append(users)
-        if cfg.observe_time:
-            channel_parts.append(time)
-            cont_parts.append(time)
-        return (np.concatenate(channel_parts, axis=-1).astype(np.float32),
-                np.concatenate(cont_parts, axis=-1).astype(np.float32))
 
     def _observation_dict(self, channel: np.ndarray, continuous: np.ndarray) -> dict[str, np.ndarray]:
         obs = {CHANNEL_AGENT: channel, CONTINUOUS_AGENT: continuous}
