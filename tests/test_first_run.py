@@ -137,3 +137,20 @@ def test_an_unusable_out_is_one_line(command, case, tmp_path, monkeypatch, capsy
               "not a folder", "read-only": f"is on a read-only filesystem ({tmp_path})"}[case]
     assert capsys.readouterr().err == f"uav-marl {command}: --out: {out} {reason}\n"
     assert not (tmp_path / "ro").exists()
+
+
+def test_a_resume_may_change_checkpoint_every_and_nothing_else_by_set(trained_run, tmp_path, capsys):
+    import shutil
+
+    import torch
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    assert uav_main(["train", "--resume", "--out", str(run), "--steps", "64", "--quiet",
+                     "--set", "train.checkpoint_every=3"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["train_config"]["checkpoint_every"] == 3
+    capsys.readouterr()
+    assert uav_main(["train", "--resume", "--out", str(run), "--steps", "96", "--set", "train.learning_rate=0.1"]) == 2
+    assert capsys.readouterr().err == (
+        "config error: --resume continues the run with its own configuration: --set train.learning_rate cannot "
+        "change (only train.checkpoint_every, train.learner_workers may)\n")

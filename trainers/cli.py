@@ -40,6 +40,9 @@ from uav_marl.vector import LAYOUTS
 BACKENDS = ("native", "rllib")
 RLLIB_FLAGS = (("num_env_runners", "--num-env-runners"), ("envs_per_env_runner", "--envs-per-env-runner"),
                ("address", "--address"), ("no_ship_package", "--no-ship-package"), ("tune", "--tune"))
+#: TrainConfig fields a native resume may change with --set train.KEY=VALUE: how the run is carried
+#: out, not what it computes (trainers.loop.RESUMABLE_CHANGES holds them too).
+RESUME_SET_FIELDS = ("checkpoint_every", "learner_workers")
 # What a resumed run takes from its checkpoint, so these flags cannot change it.
 CONFIG_FLAGS = (("agents", "--agents"), ("power", "--power"), ("layout", "--layout"), ("config", "--config"),
                 ("env_config", "--env-config"), ("seed", "--seed"), ("num_envs", "--num-envs"),
@@ -151,13 +154,14 @@ def _holds_run(out: Path, backend: str) -> bool:
 
 def resume_dir(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Path:
     """The run directory of ``--resume`` (--out), after the resume rules of both backends: --out must
-    hold a checkpoint, and only --episodes / --steps may change."""
+    hold a checkpoint, and only --episodes / --steps (and, natively, RESUME_SET_FIELDS) may change."""
     if not args.out:
         parser.error("--resume needs --out RUN_DIR (the run to continue)")
-    explicit = _given(args, CONFIG_FLAGS) + (["--set"] if args.set else [])
+    explicit = _given(args, CONFIG_FLAGS) + (["--set"] if args.set and args.backend == "rllib" else [])
     if explicit:
         parser.error(f"--resume continues the run with its own configuration; drop {', '.join(explicit)} "
                      f"(only --episodes/--steps may extend the budget)")
+    resume_settings(args.set)  # refused before the directory is held
     out = Path(args.out)
     # A mistyped RUN_DIR must not quietly start a fresh full-budget run.
     if not _holds_run(out, args.backend):
@@ -181,7 +185,21 @@ def resumed_run(args: argparse.Namespace, out: Path) -> tuple[TrainConfig, EnvCo
         train_config, env_config = configs_from_checkpoint(checkpoint)
         print(f"resuming {out} from update {int(checkpoint['loop']['update'])} "
               f"({int(checkpoint['loop']['episodes'])} episodes)", file=sys.stderr)
+        train_config = train_config.replace(**resume_settings(args.set))
     return _with_budget(args, train_config), env_config, checkpoint
+
+
+def resume_settings(assignments: list[str]) -> dict[str, Any]:
+    """The TrainConfig values of a native resume's ``--set train.KEY=VALUE``: only RESUME_SET_FIELDS,
+    else a ConfigError naming the others."""
+    train_values: dict[str, Any] = {}
+    env_values: dict[str, Any] = {}
+    apply_set_options(assignments, train_values, env_values)
+    refused = [f"env.{k}" for k in env_values] + [f"train.{k}" for k in train_values if k not in RESUME_SET_FIELDS]
+    if refused:
+        raise ConfigError(f"--resume continues the run with its own configuration: --set {', '.join(refused)} cannot "
+                          f"change (only {', '.join('train.' + k for k in RESUME_SET_FIELDS)} may)")
+    return train_values
 
 
 def check_new_run_dir(args: argparse.Namespace, parser: argparse.ArgumentParser, out: Path) -> None:

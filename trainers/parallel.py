@@ -98,7 +98,7 @@ def _serve(conn: Connection, learners: dict[str, Learner], main_ends: list[Conne
         try:
             _wait(conn)
             message = conn.recv_bytes()
-        except EOFError:
+        except (EOFError, OSError):  # the main process has ended (a reset connection when it was killed)
             return
         if not message:
             return

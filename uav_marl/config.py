@@ -20,6 +20,8 @@ from typing import Any, TypeVar
 import numpy as np
 import yaml
 
+from uav_marl.bounded_input import InputLimitError, parse_yaml, read_config_text, shown
+
 T = TypeVar("T")
 
 
@@ -84,7 +86,7 @@ def _coerce(name: str, value: Any, annotation: Any, meta: dict) -> Any:
         return _coerce(name, value, non_none[0], meta)
     if annotation is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{name}: expected true or false, got {value!r}")
+            raise ConfigError(f"{name}: expected true or false, got {shown(value)}")
         return value
     if isinstance(value, (np.integer, np.floating)):
         value = value.item()  # numpy scalars (e.g. from np.arange sweeps) become Python numbers
@@ -92,24 +94,24 @@ def _coerce(name: str, value: Any, annotation: Any, meta: dict) -> Any:
         # is_integer() is False for nan and inf, which int() would turn into a ValueError/OverflowError.
         integral = isinstance(value, int) or (isinstance(value, float) and value.is_integer())
         if isinstance(value, bool) or not integral:
-            raise ConfigError(f"{name}: expected an integer in {describe_range(meta)}, got {value!r}")
+            raise ConfigError(f"{name}: expected an integer in {describe_range(meta)}, got {shown(value)}")
         return int(value)
     if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-            raise ConfigError(f"{name}: expected a number in {describe_range(meta)}, got {value!r}")
+        # A string is no number, even one float() reads (' 200 ', fullwidth or Arabic-Indic digits): the YAML
+        # loader reads every number, 1e6 included, as one.
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number in {describe_range(meta)}, got {shown(value)}")
         try:
             return float(value)
-        except ValueError:  # a string that is no number
-            raise ConfigError(f"{name}: expected a number in {describe_range(meta)}, got {value!r}") from None
         except OverflowError:  # an int beyond the largest float
-            raise ConfigError(f"{name}: {value!r} is out of range; allowed {describe_range(meta)}") from None
+            raise ConfigError(f"{name}: {shown(value)} is out of range; allowed {describe_range(meta)}") from None
     if annotation is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{name}: expected a string ({describe_range(meta)}), got {value!r}")
+            raise ConfigError(f"{name}: expected a string ({describe_range(meta)}), got {shown(value)}")
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name}: expected a list, got {value!r}")
+            raise ConfigError(f"{name}: expected a list, got {shown(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(f"{name}[{i}]", v, args[0], meta) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -129,11 +131,11 @@ def _check_value(name: str, value: Any, meta: dict) -> None:
         return
     if meta.get("choices") is not None:
         if value not in meta["choices"]:
-            raise ConfigError(f"{name}: {value!r} is not allowed; expected {describe_range(meta)}")
+            raise ConfigError(f"{name}: {shown(value)} is not allowed; expected {describe_range(meta)}")
         return
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if not _in_range(value, meta):
-            raise ConfigError(f"{name}: {value!r} is out of range; allowed {describe_range(meta)}")
+            raise ConfigError(f"{name}: {shown(value)} is out of range; allowed {describe_range(meta)}")
 
 
 def validate(config: Any) -> None:
@@ -147,10 +149,17 @@ def validate(config: Any) -> None:
         _check_value(f.name, coerced, f.metadata)
 
 
+def _key_text(key: Any) -> str:
+    """A key for an error message: as written if it is a short string, else bounded."""
+    return key if isinstance(key, str) and len(key) <= 80 else shown(key)
+
+
 def _with_suggestion(key: str, names: set[str]) -> str:
     """``key`` followed by the closest allowed name, if one is close: a typo names its fix."""
-    close = difflib.get_close_matches(str(key), sorted(names), n=1)
-    return f"{key} (did you mean {close[0]}?)" if close else str(key)
+    if not isinstance(key, str) or len(key) > 80:
+        return _key_text(key)
+    close = difflib.get_close_matches(key, sorted(names), n=1)
+    return f"{key} (did you mean {close[0]}?)" if close else key
 
 
 def from_mapping(cls: type[T], mapping: dict | None, **overrides: Any) -> T:
@@ -174,15 +183,18 @@ def _yaml_problem(err: yaml.YAMLError) -> str:
 
 
 def load_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping; an empty file is an empty mapping. Python tags are refused (safe_load)."""
+    """Read a YAML mapping; an empty file is an empty mapping. Python tags are refused (safe_load), and
+    so is a file or document beyond the bounds of :mod:`uav_marl.bounded_input`."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = parse_yaml(read_config_text(path))
     except OSError as err:
         raise ConfigError(f"cannot read config file {path}: {err}") from None
     except UnicodeDecodeError as err:
         raise ConfigError(f"config file {path} is not UTF-8 text: byte {err.start} is "
                           f"{err.object[err.start]:#04x}") from None
+    except InputLimitError as err:
+        raise ConfigError(f"config file {path} is refused: {err}") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"config file {path} is not valid YAML: {_yaml_problem(err)}") from None
     if data is None:
@@ -195,12 +207,15 @@ def load_yaml(path: str | Path) -> dict:
 def parse_set_option(assignment: str) -> tuple[str, Any]:
     """Parse a CLI ``--set key=value`` into (key, YAML-typed value)."""
     if "=" not in assignment:
-        raise ConfigError(f"--set expects key=value, got {assignment!r}")
+        raise ConfigError(f"--set expects key=value, got {shown(assignment)}")
     key, raw = assignment.split("=", 1)
     try:
-        return key.strip(), yaml.safe_load(raw)
+        return key.strip(), parse_yaml(raw)
+    except InputLimitError as err:
+        raise ConfigError(f"--set {_key_text(key.strip())}: the value is refused: {err}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"--set {key.strip()}: {raw!r} is not a valid YAML value: {_yaml_problem(err)}") from None
+        raise ConfigError(f"--set {_key_text(key.strip())}: {shown(raw)} is not a valid YAML value: "
+                          f"{_yaml_problem(err)}") from None
 
 
 def as_dict(config: Any) -> dict:
