@@ -154,3 +154,27 @@ def test_a_resume_may_change_checkpoint_every_and_nothing_else_by_set(trained_ru
     assert capsys.readouterr().err == (
         "config error: --resume continues the run with its own configuration: --set train.learning_rate cannot "
         "change (only train.checkpoint_every, train.learner_workers may)\n")
+
+
+def test_a_run_whose_rollout_buffers_would_not_fit_is_refused_before_it_allocates(tmp_path, capsys):
+    from trainers.config import TrainConfig
+    from trainers.loop import train
+    from trainers.memory_bound import check_rollout_memory, rollout_bytes
+    from uav_marl.config import ConfigError, EnvConfig
+
+    huge = ["--num-envs", "4096", "--set", "train.rollout_steps=100000", "--set", "num_users=64",
+            "--set", "num_channels=16"]  # every value inside its declared range
+    started = time.perf_counter()
+    assert uav_main(["train", *huge, "--steps", "1", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"config error: train\.num_envs = 4096 x train\.rollout_steps = 100000 with num_users = 64, "
+                        r"num_channels = 16: the rollout buffers alone would take 7263\.2 GiB, more than 50% of this "
+                        r"machine's [0-9.]+ GiB; lower one of them\n", err), err
+    assert not (tmp_path / "run").exists() and time.perf_counter() - started < 10
+    with pytest.raises(ConfigError, match="rollout buffers alone would take"):
+        train(TrainConfig(num_envs=4096, rollout_steps=100000, steps=1, episodes=None),
+              EnvConfig(num_users=64, num_channels=16), out_dir=tmp_path / "api")
+    assert not (tmp_path / "api").exists()
+    check_rollout_memory(TrainConfig(), EnvConfig())
+    # The defaults (hybrid, N = 5, M = 3): 64 x 32 slots of (20 + 5 + 4) + (22 + 12 + 4) float32, held twice.
+    assert rollout_bytes(TrainConfig(), EnvConfig()) == 64 * 32 * ((20 + 5 + 4) + (22 + 12 + 4)) * 4 * 2

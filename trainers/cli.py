@@ -27,6 +27,7 @@ from trainers.config import (
     config_file_values,
     layout_from_flags,
 )
+from trainers.memory_bound import check_rollout_memory
 from trainers.rllib.checkpoints import is_checkpoint, read_checkpoint_meta
 from trainers.rundir import LOCK_NAME, DirectoryInUse, directory_problem, hold_directory, in_use_message, lock_holder
 from uav_marl import __version__
@@ -238,6 +239,8 @@ def train_main(argv: Sequence[str]) -> int:
         out = resume_dir(args, parser)
     else:
         train_config, env_config = configs_from_args(args, parser)
+        if args.backend == "native":
+            check_rollout_memory(train_config, env_config)  # before the run directory is made
         out = Path(args.out) if args.out else default_run_dir(args.backend, train_config)
         check_new_run_dir(args, parser, out)
     problem = directory_problem(out)

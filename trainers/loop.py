@@ -43,6 +43,7 @@ from trainers.checkpoint import (
 from trainers.config import TrainConfig
 from trainers.learner import Learner
 from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
+from trainers.memory_bound import check_rollout_memory
 from trainers.parallel import LearnerGroup
 from trainers.per_user import per_user_networks
 from trainers.policy_scope import policy_scope
@@ -468,6 +469,7 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
     cfg = train_config
     env_config = env_config if env_config is not None else EnvConfig()
     out = Path(out_dir) if out_dir is not None else None
+    check_rollout_memory(cfg, env_config)  # before the run directory is made and anything allocated
     torch.set_num_threads(cfg.torch_threads)
     keep_freed_memory()
     if not resume:
