@@ -178,3 +178,30 @@ def test_a_run_whose_rollout_buffers_would_not_fit_is_refused_before_it_allocate
     check_rollout_memory(TrainConfig(), EnvConfig())
     # The defaults (hybrid, N = 5, M = 3): 64 x 32 slots of (20 + 5 + 4) + (22 + 12 + 4) float32, held twice.
     assert rollout_bytes(TrainConfig(), EnvConfig()) == 64 * 32 * ((20 + 5 + 4) + (22 + 12 + 4)) * 4 * 2
+
+
+def test_a_force_run_stopped_before_its_first_checkpoint_leaves_nothing_to_mistake_for_it(trained_run, tmp_path,
+                                                                                          monkeypatch, capsys):
+    """kill -9 of ``train --force`` over a finished run, before the new run's first checkpoint: the old
+    checkpoint must not be resumed or evaluated as the new run's."""
+    import shutil
+
+    import trainers.loop
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+
+    def killed(self):  # the moment of the kill: the new run's config and logs written, its checkpoint not yet
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainers.loop.TrainingRun, "save", killed)
+    assert uav_main(["train", *TINY, "--seed", "7", "--steps", "64", "--force", "--out", str(run)]) == 130
+    monkeypatch.undo()
+    assert not (run / "checkpoint.pt").exists() and "seed: 7" in (run / "config.yaml").read_text()
+    capsys.readouterr()
+    assert uav_main(["evaluate", str(run), "--episodes", "2"]) == 2
+    assert capsys.readouterr().err == (f"checkpoint error: {run} is not a run directory (checkpoint.pt missing) "
+                                       f"nor a checkpoint\n")
+    with pytest.raises(SystemExit):
+        uav_main(["train", "--resume", "--out", str(run)])
+    assert f"--resume: no checkpoint.pt in {run}" in capsys.readouterr().err

@@ -37,6 +37,7 @@ import numpy as np
 
 FORMAT = "uav-marl-native"
 VERSION = 2  # 2: a sha256 digest; histories in the run directory's CSVs, not in the checkpoint
+EVALUATION_NAME = "evaluation.json"  # what uav-marl evaluate writes into a run directory
 CHECKPOINT_NAME = "checkpoint.pt"
 _NDARRAY = "__ndarray__"
 
@@ -263,6 +264,24 @@ def _refusal_reason(err: Exception) -> str:
 
 def atomic_write_text(path: Path, text: str) -> None:
     write_atomically(path, text.encode())
+
+
+def discard_previous_run(directory: Path) -> None:
+    """Before a new run starts in ``directory`` (``uav-marl train --force``): remove the previous run's
+    checkpoint and evaluation before anything of the new run is written, so that a new run killed
+    before its own first checkpoint leaves no checkpoint that ``--resume`` or ``evaluate`` would take
+    for it (both refuse: no checkpoint.pt)."""
+    removed = False
+    for name in (CHECKPOINT_NAME, EVALUATION_NAME):
+        if (directory / name).exists():
+            (directory / name).unlink()
+            removed = True
+    if removed:  # the removals reach the disk before the new run's files
+        fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def find_checkpoint(path: str | Path) -> Path | None:

@@ -85,7 +85,8 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (its own config is used)")
     p.add_argument("--force", action="store_true",
-                   help="start a new run in an --out that is not empty (its logs and checkpoint are replaced)")
+                   help="start a new run in an --out that is not empty (its checkpoint and evaluation are removed "
+                        "first, its logs replaced)")
     p.add_argument("--quiet", action="store_true", help="no progress bar (RLlib: no per-iteration lines)")
     rllib = p.add_argument_group("RLlib backend (only with --backend rllib)")
     rllib.add_argument("--num-env-runners", type=int, default=None,

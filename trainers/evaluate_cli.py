@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, find_checkpoint, write_atomically
+from trainers.checkpoint import CHECKPOINT_NAME, EVALUATION_NAME, CheckpointError, find_checkpoint, write_atomically
 from trainers.config import apply_set_options, config_file_values
 from trainers.policy_scope import check_scope, policy_scope
 from trainers.rllib.checkpoints import is_checkpoint, policy_from_checkpoint
@@ -154,7 +154,7 @@ def evaluate_main(argv: Sequence[str]) -> int:
     if args.episodes < 1:
         parser.error(f"--episodes: {args.episodes} is out of range; allowed [1, inf)")
     target = Path(args.path)
-    output = Path(args.output) if args.output else (target if target.is_dir() else target.parent) / "evaluation.json"
+    output = Path(args.output) if args.output else (target if target.is_dir() else target.parent) / EVALUATION_NAME
     problem = output_problem(args, output)
     if problem:  # the command line parsed: the message alone, no usage text
         raise CommandError(problem)

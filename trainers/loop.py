@@ -35,6 +35,7 @@ from trainers.checkpoint import (
     VERSION,
     CheckpointError,
     RunState,
+    discard_previous_run,
     from_storable,
     load_checkpoint,
     save_checkpoint,
@@ -315,6 +316,8 @@ class TrainingRun:
             self.state = self._restore(checkpoint)
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
+            if checkpoint is None:
+                discard_previous_run(out)
             write_run_config(out, cfg, env_config)
         self.tracker = EpisodeTracker(self.state, self.agents)
         # Forked before the logger starts TensorBoard's writer thread: a fork copies only the calling thread.
