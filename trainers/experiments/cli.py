@@ -119,15 +119,19 @@ def _main(argv: Sequence[str] | None = None) -> int:
         if missing:
             print(missing, file=sys.stderr)
             return 2
-        report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
-        wrote = (f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}" if report["summary_written"]
-                 else "every learner job failed: no summary.csv or figure.png written")
-        print(f"{name}: {report['ran']} jobs ran, {report['skipped']} already done, "
-              f"{report['reused']} copied from sibling experiments, "
-              f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; {wrote}")
-        if report["failures"]:
-            status = 1
+        status = max(status, _sweep(args, name, experiment, out_dir))
     return status
+
+
+def _sweep(args: argparse.Namespace, name: str, experiment: Experiment, out_dir: Path) -> int:
+    """Run the experiment's pending jobs and say what was done; 1 if a job failed."""
+    report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
+    wrote = (f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}" if report["summary_written"]
+             else "every learner job failed: no summary.csv or figure.png written")
+    print(f"{name}: {report['ran']} jobs ran, {report['skipped']} already done, "
+          f"{report['reused']} copied from sibling experiments, "
+          f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; {wrote}")
+    return 1 if report["failures"] else 0
 
 
 def missing_extra(experiment: Experiment) -> str | None:
