@@ -71,7 +71,9 @@ def run_one(library: str, steps: int, seed: int, env: str, evaluate: bool) -> di
     else:
         record = {"library": result.library, "env_steps": result.env_steps, "train_wall_s": result.train_wall_s,
                   "env_steps_per_s": result.env_steps_per_s, "settings": result.settings}
-    return {**record, "key": library, "seed": seed, "budget_steps": steps, "env": env}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
+    return {**record, "key": library, "seed": seed, "budget_steps": steps, "env": env, "commit": commit.strip(),
+            "date": time.strftime("%Y-%m-%d %H:%M")}
 
 
 def run_child(library: str, steps: int, seed: int, env: str, evaluate: bool, out: Path,
