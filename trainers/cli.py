@@ -300,7 +300,8 @@ def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
 
 def announce_start(out: Path, backend: str, quiet: bool) -> None:
     """Where the run goes and how to watch it, before the seconds of silence that loading takes."""
-    watch = f"  (watch it: tensorboard --logdir {out / 'tb'})" if importlib.util.find_spec("tensorboard") else ""
+    native_tb = backend == "native" and importlib.util.find_spec("tensorboard") is not None
+    watch = f"  (watch it: tensorboard --logdir {out / 'tb'})" if native_tb else ""
     print(f"run directory: {out}{watch}", file=sys.stderr)
     if backend == "native" and not quiet:
         print("loading torch, the learners and the simulator's compiled kernels (the first run after an install "
