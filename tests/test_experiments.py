@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -339,3 +340,30 @@ def test_power_options_do_not_hash_for_a_layout_without_powers():
         maxed = weights[1][agent].actor.state_dict()
         for name, mid in learner.actor.state_dict().items():
             assert torch.equal(mid, maxed[name]), (agent, name)
+
+
+@pytest.mark.parametrize("where", ["flag", "RAY_ADDRESS"])
+def test_a_ray_cluster_without_ray_is_one_error_naming_the_extra(where, tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the rllib extra were not installed
+    for var in ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_USAGE_STATS_ENABLED"):  # set for Ray's import
+        monkeypatch.setenv(var, "0")
+    argv = ["users", "--quick", "--out", str(tmp_path), "--no-progress"]
+    if where == "flag":
+        argv += ["--address", "127.0.0.2:6379"]
+    else:
+        monkeypatch.setenv("RAY_ADDRESS", "127.0.0.2:6379")
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--address 127.0.0.2:6379" in err and "uav-marl[rllib]" in err
+    assert not (tmp_path / "users").exists()
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--address", "auto", "--jobs", "2"], "--jobs runs local processes; with a Ray cluster (auto)"),
+    (["--no-ship-package"], "--no-ship-package: only with --address")])
+def test_ray_cluster_flags_that_do_not_fit_are_refused(argv, message, tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["users", "--quick", "--out", str(tmp_path), *argv])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "users").exists()

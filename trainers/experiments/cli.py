@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import signal
 import sys
 import threading
@@ -14,6 +15,7 @@ from typing import Any
 from trainers.checkpoint import WriteError
 from trainers.experiments.claims import claims_markdown, evaluate_claims, figure_tables
 from trainers.experiments.jobs import make_jobs
+from trainers.experiments.ray_pool import RayClusterError, require_ray
 from trainers.experiments.runner import run_experiment, write_outputs
 from trainers.experiments.spec import EXPERIMENTS, RL_METHODS, Experiment, load_experiment
 from trainers.experiments.store import HistoryFileError, RunsFileError, read_runs
@@ -32,13 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=int, help="seeds per point (default: the spec's, 5 in the packaged specs)")
     parser.add_argument("--episodes", type=int, help="training episodes per learner (overrides the spec)")
     parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per job (spec default: 100)")
-    parser.add_argument("--jobs", type=int, default=1, help="jobs run in parallel processes (default 1)")
+    parser.add_argument("--jobs", type=int, help="jobs run in parallel local processes (default 1)")
     parser.add_argument("--quick", action="store_true", help="the spec's quick profile: tiny budgets, seconds")
     parser.add_argument("--out", default="results", help="results root; files go to OUT/NAME/ (default results)")
     parser.add_argument("--config", help="an experiment YAML to use instead of the packaged experiments/NAME.yaml")
     parser.add_argument("--plot-only", action="store_true", help="rebuild summary.csv and figure.png only")
     parser.add_argument("--dry-run", action="store_true", help="list the jobs and how many are pending")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--address", default=None,
+                        help="run the jobs as tasks of one CPU on this Ray cluster ('auto', 'HOST:6379'; needs the "
+                        "rllib extra); default: RAY_ADDRESS if set, else local processes (--jobs)")
+    parser.add_argument("--no-ship-package", action="store_true",
+                        help="with --address: do not ship uav_marl/trainers through runtime_env (workers have them)")
     return parser
 
 
@@ -56,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: finished jobs are in runs.csv; run the same command again to resume", file=sys.stderr)
         return 130
-    except (RunsFileError, HistoryFileError, DirectoryInUse, CommandError) as err:
+    except (RunsFileError, HistoryFileError, DirectoryInUse, CommandError, RayClusterError) as err:
         print(f"uav-marl experiment: {err}", file=sys.stderr)
         return 2
     except WriteError as err:
@@ -75,6 +82,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--{option.replace('_', '-')}: {value} is out of range; allowed [1, inf)")
     if args.config and args.name == "all":
         parser.error("--config names one experiment; it cannot be used with 'all'")
+    address = _ray_address(parser, args)
     problem = None if args.dry_run else directory_problem(Path(args.out))
     if problem:
         raise CommandError(f"--out: {args.out} {problem}")
@@ -119,13 +127,17 @@ def _main(argv: Sequence[str] | None = None) -> int:
         if missing:
             print(missing, file=sys.stderr)
             return 2
-        status = max(status, _sweep(args, name, experiment, out_dir))
+        if address is not None:
+            require_ray(address)
+        status = max(status, _sweep(args, name, experiment, out_dir, address))
     return status
 
 
-def _sweep(args: argparse.Namespace, name: str, experiment: Experiment, out_dir: Path) -> int:
-    """Run the experiment's pending jobs and say what was done; 1 if a job failed."""
-    report = run_experiment(experiment, args.out, jobs=args.jobs, progress=not args.no_progress)
+def _sweep(args: argparse.Namespace, name: str, experiment: Experiment, out_dir: Path, address: str | None) -> int:
+    """Run the experiment's pending jobs (on the Ray cluster at ``address`` if not None) and say what
+    was done; 1 if a job failed."""
+    report = run_experiment(experiment, args.out, jobs=args.jobs or 1, progress=not args.no_progress,
+                            address=address, ship_package=not args.no_ship_package)
     wrote = (f"wrote {out_dir / 'summary.csv'} and {out_dir / 'figure.png'}" if report["summary_written"]
              else "every learner job failed: no summary.csv or figure.png written")
     print(f"{name}: {report['ran']} jobs ran, {report['skipped']} already done, "
@@ -141,6 +153,21 @@ def missing_extra(experiment: Experiment) -> str | None:
         return None
     return (f"uav-marl experiment {experiment.spec.name}: its learners ({', '.join(learners)}) need the training "
             f"extra (torch): pip install 'uav-marl[train]'")
+
+
+def _ray_address(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """The Ray cluster to run the jobs on (--address, else RAY_ADDRESS), or None for local processes."""
+    address = args.address or os.environ.get("RAY_ADDRESS") or None
+    if address is None:
+        if args.no_ship_package:
+            parser.error("--no-ship-package: only with --address (or RAY_ADDRESS)")
+        return None
+    if args.jobs is not None:
+        parser.error(f"--jobs runs local processes; with a Ray cluster ({address}) its CPUs set how many jobs "
+                     "run at once: give one of the two")
+    if args.name in ("generalisation", "report") and args.address:
+        parser.error(f"--address: only for the figure sweeps ({', '.join(EXPERIMENTS)}, all), not {args.name}")
+    return address
 
 
 def _generalisation(args: argparse.Namespace) -> int:

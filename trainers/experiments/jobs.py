@@ -27,7 +27,9 @@ from uav_marl.layout import HYBRID, layout_named
 from uav_marl.planning import mission_time_lower_bound_s
 from uav_marl.stats import mean_ci95
 
-SOURCE_ROOT = Path(__file__).resolve().parents[2]
+#: The packages whose sources code_version hashes, each found where it is imported from (a Ray
+#: worker gets each in a folder of its own), in the order the digest has always taken them.
+SOURCE_DIRS = (Path(__file__).resolve().parents[1], Path(physics.__file__).resolve().parent)
 #: Bump when the meaning of a job's result changes, so old rows stop matching.
 JOB_SCHEMA = 1
 EVAL_SEED_STRIDE = 10**6
@@ -193,7 +195,7 @@ def code_version() -> str:
     """
     digest = hashlib.sha256()
     # The command lines and the RLlib backend do not change what a job computes (nor does this package).
-    for path in sorted([*SOURCE_ROOT.glob("uav_marl/*.py"), *SOURCE_ROOT.glob("trainers/*.py")]):
+    for path in (path for folder in SOURCE_DIRS for path in sorted(folder.glob("*.py"))):
         if path.name not in ("cli.py", "rllib.py"):
             digest.update(path.name.encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:12]

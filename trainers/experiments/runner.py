@@ -13,6 +13,7 @@ from typing import Any
 
 from trainers.experiments.jobs import Job, make_jobs, run_job
 from trainers.experiments.plots import plot_experiment
+from trainers.experiments.ray_pool import run_on_ray
 from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import HISTORIES, append_run, fmt_x, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
@@ -27,7 +28,7 @@ def _init_worker(parent_pid: int) -> None:
 
 
 def run_experiment(experiment: Experiment, out_root: str | Path = "results", jobs: int = 1,
-                   progress: bool = True) -> dict[str, Any]:
+                   progress: bool = True, address: str | None = None, ship_package: bool = True) -> dict[str, Any]:
     """Run the experiment's pending jobs, then write summary.csv and figure.png (atomically), unless
     every learner job that ran failed: those files would show the baselines alone as the figure.
 
@@ -35,14 +36,19 @@ def run_experiment(experiment: Experiment, out_root: str | Path = "results", job
     failures (label, error) of jobs that raised (those get no row and re-run next time) and whether
     the summary was written. A runs.csv that cannot be written (a full disk) stops the sweep with a
     WriteError; the rows already there stay.
+
+    With ``address`` ('auto', 'HOST:PORT') the jobs run as tasks on that Ray cluster
+    (:mod:`~trainers.experiments.ray_pool`, shipping the package unless ``ship_package`` is False)
+    instead of ``jobs`` local processes.
     """
     out_dir = Path(out_root) / experiment.spec.name
     # One sweep per results folder: two would append every job twice (DirectoryInUse for the second).
     with hold_directory(out_dir, "results folder", folders=(HISTORIES,)):
-        return _run_pending_jobs(experiment, out_dir, jobs, progress)
+        return _run_pending_jobs(experiment, out_dir, jobs, progress, address, ship_package)
 
 
-def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress: bool) -> dict[str, Any]:
+def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress: bool, address: str | None,
+                      ship_package: bool) -> dict[str, Any]:
     runs_path = out_dir / "runs.csv"
     all_jobs = make_jobs(experiment)
     done = {row["config_hash"] for row in read_runs(runs_path)}
@@ -68,7 +74,9 @@ def _run_pending_jobs(experiment: Experiment, out_dir: Path, jobs: int, progress
             bar.update(1)
 
     try:
-        if jobs <= 1 or len(pending) <= 1:
+        if address is not None and pending:
+            run_on_ray(pending, out_dir, finished, address, ship_package)
+        elif jobs <= 1 or len(pending) <= 1:
             for job in pending:
                 try:
                     row, error = run_job(job, out_dir), None
