@@ -37,16 +37,16 @@ pytest.importorskip("torch")
 if not Path("/proc/self/cmdline").exists():
     pytest.skip("the cluster's processes are found through /proc", allow_module_level=True)
 
-from trainers.experiments import cli, spec  # noqa: E402
+from trainers.experiments import cli, jobs, spec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RAY = Path(sys.executable).parent / "ray"
 HEAD_IP, WORKER_IP = "127.0.0.2", "127.0.0.3"
 TIMING_FIELDS = ("wall_s", "finished_at")
-#: The quick 'users' sweep (Fig. 4) but its hybrid_long jobs, the only slow ones (tens of seconds each).
-FAST_METHODS = [m for m in spec.load_experiment("users", quick=True).spec.methods if m != "hybrid_long"]
-#: The learners alone: the sweeps that the faults interrupt.
-LEARNERS = ["hybrid", "ep", "triple"]
+QUICK_USERS = spec.load_experiment("users", quick=True)
+#: The sweeps that the faults interrupt: the quick users sweep without its learners, whose first job in
+#: each new worker process spends most of its time importing torch.
+NO_LEARNERS = [m for m in QUICK_USERS.spec.methods if m not in spec.RL_METHODS]
 DRIVER_TIMEOUT_S = 240
 
 
@@ -175,12 +175,12 @@ def spec_file(folder: Path, methods: list[str]) -> Path:
     return path
 
 
-def driver_args(config: Path, out: Path, address: str) -> list[str]:
-    return [sys.executable, "-m", "trainers.experiments.cli", "users", "--quick", "--config", str(config),
-            "--out", str(out), "--no-progress", "--address", address]
+def driver_args(config: Path | None, out: Path, address: str) -> list[str]:
+    return [sys.executable, "-m", "trainers.experiments.cli", "users", "--quick", "--out", str(out), "--no-progress",
+            "--address", address, *(["--config", str(config)] if config else [])]
 
 
-def run_driver(cluster: LocalCluster, config: Path, out: Path) -> subprocess.CompletedProcess:
+def run_driver(cluster: LocalCluster, config: Path | None, out: Path) -> subprocess.CompletedProcess:
     done = subprocess.run(driver_args(config, out, cluster.address), capture_output=True, text=True, cwd=ROOT,
                           env=cluster.env(), timeout=DRIVER_TIMEOUT_S, stdin=subprocess.DEVNULL)
     assert done.returncode == 0, done.stdout + done.stderr[-3000:]
@@ -209,22 +209,20 @@ def history_without_times(path: Path) -> list[list[str]]:
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> tuple[Path, dict[str, dict[str, str]]]:
-    """The FAST_METHODS sweep with --jobs 2 (local processes): its folder and its rows."""
+    """The quick users sweep with --jobs 2 (local processes): its folder and its rows."""
     folder = tmp_path_factory.mktemp("local")
-    config = spec_file(folder, FAST_METHODS)
-    assert cli.main(["users", "--quick", "--config", str(config), "--jobs", "2", "--out", str(folder),
-                     "--no-progress"]) == 0
+    assert cli.main(["users", "--quick", "--jobs", "2", "--out", str(folder), "--no-progress"]) == 0
     return folder, timeless(stored_rows(folder))
 
 
 def test_cluster_sweep_gives_the_rows_of_a_local_two_process_sweep(cluster, reference, tmp_path):
     local, expected = reference
-    done = run_driver(cluster, spec_file(tmp_path, FAST_METHODS), tmp_path)
+    done = run_driver(cluster, None, tmp_path)
     assert "2 node(s), 2 CPU(s)" in done.stderr and "0 failed" in done.stdout
     rows = timeless(stored_rows(tmp_path))
-    assert rows == expected  # cell for cell, code_version included
+    assert len(rows) == len(jobs.make_jobs(QUICK_USERS)) and rows == expected  # cell for cell, code_version too
     histories = [row["history"] for row in rows.values() if row["history"]]
-    assert len(histories) == sum(m in spec.RL_METHODS for m in FAST_METHODS) * 2 * 2  # two N, two seeds
+    assert len(histories) == sum(job.method in spec.RL_METHODS for job in jobs.make_jobs(QUICK_USERS))
     for history in histories:
         assert history_without_times(tmp_path / "users" / history) == history_without_times(local / "users" / history)
     assert not list((tmp_path / "users").glob("runs/*")), "the workers' trainer folders stay on their nodes"
@@ -243,7 +241,7 @@ def wait_for_rows(out: Path, count: int, driver: subprocess.Popen, timeout_s: fl
 
 def test_a_driver_killed_mid_sweep_and_started_again_runs_only_the_missing_jobs(cluster, reference, tmp_path):
     _, expected = reference
-    config = spec_file(tmp_path, LEARNERS)
+    config = spec_file(tmp_path, NO_LEARNERS)
     driver = subprocess.Popen(driver_args(config, tmp_path, cluster.address), cwd=ROOT, env=cluster.env(),
                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -252,7 +250,7 @@ def test_a_driver_killed_mid_sweep_and_started_again_runs_only_the_missing_jobs(
         driver.kill()
         driver.wait()
     before = stored_rows(tmp_path)
-    total = len(LEARNERS) * 2 * 2
+    total = len(jobs.make_jobs(spec.load_experiment(config, quick=True)))
     assert 3 <= len(before) < total
     done = run_driver(cluster, config, tmp_path)
     assert re.search(rf"\b{total - len(before)} jobs ran, {len(before)} already done", done.stdout), done.stdout
@@ -265,7 +263,7 @@ def test_a_driver_killed_mid_sweep_and_started_again_runs_only_the_missing_jobs(
 def test_a_worker_node_lost_mid_sweep_still_ends_with_every_row_once(cluster, reference, tmp_path):
     # Last: the cluster keeps only its head after this.
     _, expected = reference
-    config = spec_file(tmp_path, LEARNERS)
+    config = spec_file(tmp_path, NO_LEARNERS)
     driver = subprocess.Popen(driver_args(config, tmp_path, cluster.address), cwd=ROOT, env=cluster.env(),
                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -278,4 +276,14 @@ def test_a_worker_node_lost_mid_sweep_still_ends_with_every_row_once(cluster, re
     assert driver.returncode == 0, stdout + stderr[-3000:]
     assert "0 failed" in stdout and "job failed" not in stderr
     rows = timeless(stored_rows(tmp_path))
-    assert len(rows) == len(LEARNERS) * 2 * 2 and rows == {h: expected[h] for h in rows}
+    assert len(rows) == len(jobs.make_jobs(spec.load_experiment(config, quick=True)))
+    assert rows == {h: expected[h] for h in rows}
+
+
+def test_an_address_where_no_cluster_answers_is_one_error_line(tmp_path):
+    port = free_port()  # nothing listens there
+    done = subprocess.run(driver_args(None, tmp_path, f"{HEAD_IP}:{port}"), capture_output=True, text=True, cwd=ROOT,
+                          env={k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}, timeout=60)
+    assert done.returncode == 2 and done.stderr.startswith(f"uav-marl experiment: --address {HEAD_IP}:{port}: "
+                                                           "cannot join the Ray cluster there")
+    assert len(done.stderr.strip().splitlines()) == 1 and not (tmp_path / "users" / "runs.csv").exists()

@@ -14,6 +14,7 @@ The package travels to the workers as the RLlib backend ships it (:func:`trainer
 
 from __future__ import annotations
 
+import socket
 import sys
 import tempfile
 from collections.abc import Callable
@@ -27,6 +28,8 @@ from trainers.experiments.jobs import Job, run_job
 TASK_RETRIES = 3
 #: Seconds between the driver's looks at its signals while it waits for results (Ctrl-C, SIGTERM).
 WAIT_TIMEOUT_S = 1.0
+#: Seconds to wait for the head's port to accept a connection before joining.
+CONNECT_TIMEOUT_S = 10.0
 RAY_EXTRA_HINT = "pip install 'uav-marl[rllib]'"
 
 Finished = Callable[[Job, "dict[str, Any] | None", "BaseException | None"], None]
@@ -79,10 +82,22 @@ def _join(address: str, ship_package: bool) -> None:
     from trainers.rllib.ray_setup import init_ray
 
     try:
+        _check_reachable(address)
         init_ray(address, ship_package=ship_package)
     except ConnectionError as err:
         raise RayClusterError(f"--address {address}: cannot join the Ray cluster there ({err}); start one "
-                              "with 'ray start --head' (docs/interop.md, Scaling out)") from err
+                              "with 'ray start --head' (docs/interop.md, Sweeps on a Ray cluster)") from err
+
+
+def _check_reachable(address: str) -> None:
+    """ConnectionError at once if nothing listens at HOST:PORT (ray.init would retry for minutes)."""
+    host, _, port = address.rpartition(":")
+    if address == "auto" or address.startswith("ray://") or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as err:
+        raise ConnectionError(f"nothing answers at {address}: {err}") from err
 
 
 def _report_cluster(ray: Any, pending: int) -> None:
