@@ -10,14 +10,9 @@ import torch
 from gymnasium import spaces
 
 from trainers.config import TrainConfig
-from trainers.ppo import (
-    Actor,
-    CategoricalDist,
-    DiagGaussianDist,
-    PPOLearner,
-    RaggedCategoricalDist,
-    compute_gae,
-)
+from trainers.distributions import CategoricalDist, DiagGaussianDist, RaggedCategoricalDist
+from trainers.networks import Actor
+from trainers.ppo import PPOLearner, compute_gae
 
 LN2, LN3 = math.log(2.0), math.log(3.0)
 
@@ -391,3 +386,29 @@ def test_foreach_adam_gives_the_parameters_of_the_per_tensor_loop_bit_for_bit():
     assert fast.optimizer.defaults["foreach"] and not loop.optimizer.defaults["foreach"]
     for p, q in zip(fast.optimizer.param_groups[0]["params"], loop.optimizer.param_groups[0]["params"], strict=True):
         assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize("layout", ["hybrid", "triple", "ep"])
+def test_make_ppo_learner_fits_the_simulators_spaces(layout):
+    """The factory reads the spaces from the configs alone; they are the simulator's, and its actions
+    are valid ones. The utility path and the per_user head go to the agents they belong to."""
+    from trainers.ppo import make_ppo_learner
+    from uav_marl.config import EnvConfig
+    from uav_marl.layout import layout_named
+    from uav_marl.vector import UAVSemComVector
+
+    env_config = EnvConfig(num_users=3, num_channels=2)
+    sim = UAVSemComVector(2, layout, env_config)
+    obs, _ = sim.reset(seed=0)
+    for agent in sim.agents:
+        learner = make_ppo_learner(layout_named(layout), agent, TrainConfig(layout=layout), env_config, seed=1)
+        assert learner.action_space == sim.action_space(agent)
+        assert learner.obs_dim == sim.observation_space(agent).shape[0]
+        assert all(sim.action_space(agent).contains(a) for a in learner.predict(obs[agent]))
+        assert learner.utility_dims == (3 if agent == "continuous_agent" else 0)
+        assert learner.actor.user_channels == ((3, 2) if agent == "channel_agent" else None)
+    with pytest.raises(ValueError, match="not an agent of layout"):
+        make_ppo_learner(layout_named(layout), "uav_agent", TrainConfig(layout=layout), env_config, seed=1)
+    with pytest.raises(ValueError, match="is not train_config.layout"):
+        make_ppo_learner(layout_named("triple" if layout != "triple" else "ep"), "channel_agent",
+                         TrainConfig(layout=layout), env_config, seed=1)

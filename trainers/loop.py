@@ -46,22 +46,18 @@ from trainers.learner import Learner
 from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
 from trainers.memory_bound import check_rollout_memory
 from trainers.parallel import LearnerGroup
-from trainers.per_user import per_user_networks
 from trainers.policy_scope import policy_scope
-from trainers.ppo import PPOLearner
+from trainers.ppo import make_ppo_learner
 from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 from uav_marl.curriculum import DataCurriculum
 from uav_marl.layout import layout_named
-from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, UAVSemComVector
+from uav_marl.vector import UAVSemComVector
 
 # Fields that may differ between a checkpoint and the run resuming it.
 #: learner_workers changes no number computed (trainers.parallel), so a run may resume with another.
 RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every", "learner_workers")
-#: Where a tanh-squashed power entry starts for initial_power 'max': tanh never reaches the top of
-#: [-1, 1], and tanh(3) = 0.995 is P_max to within 0.25%.
-SQUASHED_TOP = 3.0
 RECENT_EPISODES = 100
 
 
@@ -104,51 +100,21 @@ def keep_freed_memory() -> None:
     mallopt(m_trim_threshold, 128 * 2**20)
 
 
-def initial_action_mean(train_config: TrainConfig, agent: str, action_space: Any,
-                        num_users: int) -> np.ndarray | None:
-    """The starting mean of ``agent``'s Box action that ``initial_power`` asks for (None: zero)."""
-    entries = layout_named(train_config.layout).power_entries(num_users).get(agent)
-    if train_config.initial_power == "mid" or entries is None:
-        return None
-    mean = np.zeros(action_space.shape, np.float32)
-    mean[entries] = SQUASHED_TOP if train_config.squash_actions else 1.0  # 1.0: the top of [-1, 1], P_max
-    return mean
-
-
 def build_learners(train_config: TrainConfig, env_config: EnvConfig,
                    custom: Mapping[str, Learner] | None = None) -> dict[str, Learner]:
     """A PPOLearner for every agent of the layout (in agent order, after seeding), except those in
     ``custom``. Used by training and to rebuild learners from a checkpoint."""
     custom = dict(custom or {})
-    if train_config.channel_head == "per_user" and env_config.channel_action != "multidiscrete":
-        raise ConfigError("channel_head: 'per_user' (the default) needs channel_action 'multidiscrete' (one choice "
-                          "per user); with the joint code use --set train.channel_head=mlp")
-    probe = UAVSemComVector(1, train_config.layout, env_config)
-    unknown = sorted(set(custom) - set(probe.agents))
+    layout = layout_named(train_config.layout)
+    unknown = sorted(set(custom) - set(layout.agents))
     if unknown:
-        raise ValueError(f"learners: unknown agent(s) {unknown}; agents of layout {train_config.layout!r} "
-                         f"are {list(probe.agents)}")
+        raise ValueError(f"learners: unknown agent(s) {unknown}; agents of layout {layout.name!r} are "
+                         f"{list(layout.agents)}")
     seed_everything(train_config.seed)
-    _, learner_seeds = derived_seeds(train_config.seed, len(probe.agents))
-    learners: dict[str, Learner] = {}
-    for agent, learner_seed in zip(probe.agents, learner_seeds, strict=True):
-        if agent in custom:
-            learners[agent] = custom[agent]
-        else:
-            # The first N entries of the continuous action are the model scales eta_n.
-            etas = env_config.num_users if agent == CONTINUOUS_AGENT else 0
-            utility_dims = etas if train_config.utility_advantage else 0
-            per_user = train_config.channel_head == "per_user" and agent == CHANNEL_AGENT
-            action_space = probe.action_space(agent)
-            initial_mean = initial_action_mean(train_config, agent, action_space, env_config.num_users)
-            networks = None if train_config.network == "mlp" else \
-                per_user_networks(agent, env_config, train_config, initial_mean, etas, bool(utility_dims))
-            learners[agent] = PPOLearner(probe.observation_space(agent), action_space,
-                                         train_config, seed=learner_seed, utility_dims=utility_dims,
-                                         user_channels=(env_config.num_users, env_config.num_channels)
-                                         if per_user and networks is None else None,
-                                         initial_mean=initial_mean, model_scale_dims=etas, networks=networks)
-    return learners
+    _, learner_seeds = derived_seeds(train_config.seed, len(layout.agents))
+    return {agent: custom[agent] if agent in custom
+            else make_ppo_learner(layout, agent, train_config, env_config, learner_seed)
+            for agent, learner_seed in zip(layout.agents, learner_seeds, strict=True)}
 
 
 def potential_shaping(remaining_before: np.ndarray, remaining_after: np.ndarray, done: np.ndarray,
@@ -296,7 +262,6 @@ class TrainingRun:
     def __init__(self, cfg: TrainConfig, env_config: EnvConfig, out: Path | None,
                  learners: Mapping[str, Learner] | None, checkpoint: dict[str, Any] | None) -> None:
         self.cfg, self.env_config, self.out = cfg, env_config, out
-        seed_everything(cfg.seed)
         self.learners = build_learners(cfg, env_config, learners)
         self.agents = tuple(self.learners)
         # One simulator per N of num_users_mix (the env's N alone without one); each rollout plays one, in

@@ -36,7 +36,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from trainers.config import LOG_STD_HIGH, LOG_STD_LOW, TrainConfig
-from trainers.ppo import PAIR_FEATURES, CategoricalDist, DiagGaussianDist, initial_log_std, layer_init, mlp
+from trainers.distributions import CategoricalDist, DiagGaussianDist
+from trainers.networks import PAIR_FEATURES, initial_log_std, layer_init, mlp
 from uav_marl.actions import CHANNEL_AGENT, POWER_AGENT
 from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.layout import PowerSource, layout_named

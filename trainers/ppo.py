@@ -1,32 +1,21 @@
 """One PPO learner per agent (Sec. IV of the paper), written to be read top to bottom, CleanRL style.
 
-Each agent owns an actor and a critic (separate MLPs, orthogonal init), an Adam optimiser, a
-rollout buffer and its own ``torch.Generator`` (action sampling and minibatch order), so agents
-never share randomness or parameters. The policy head follows the agent's action space:
-
-===================  ==================================================================
-``Discrete(n)``      Categorical over n logits (the paper's joint channel code)
-``MultiDiscrete``    one independent Categorical per entry (per user); log-probs and
-                     entropies are summed over the factors
-``Box``              diagonal Gaussian N(mu, sigma^2) (the paper's mean and variance heads);
-                     log sigma is a free parameter per dimension by default, or a head on the
-                     actor features (``state_dependent_std``); summed over dimensions
-===================  ==================================================================
+Each agent owns an actor and a critic (:mod:`trainers.networks`), an Adam optimiser, a rollout buffer
+and its own ``torch.Generator`` (action sampling and minibatch order), so agents never share
+randomness or parameters. The policy's distribution follows the agent's action space
+(:mod:`trainers.distributions`).
 
 The env receives Box actions clipped into the space, or tanh-squashed (every entry with
 ``squash_actions``, the continuous agent's model scales with ``squash_model_scales``); the learner
 keeps the unclipped (pre-squash) sample, so the log-probability of the action it learns from is the
 one it drew.
 
-The learner interface the rollout loop relies on (see :class:`trainers.learner.Learner`):
-``act(obs) -> env action`` (explore and remember), ``observe(reward, terminated, truncated,
-final_obs)``, ``update(next_obs, progress) -> metrics``, ``predict(obs, deterministic)``
-(side-effect free), ``state_dict()`` / ``load_state_dict()``.
+:class:`PPOLearner` implements :class:`trainers.learner.Learner`, the interface the rollout loop
+relies on, utility path included.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -34,280 +23,17 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from torch import nn
-from torch.nn import functional as F
 
-from trainers.config import LOG_STD_HIGH, LOG_STD_LOW, TrainConfig
+from trainers.config import TrainConfig
+from trainers.networks import Actor, Critic
+from trainers.per_user import per_user_networks
+from uav_marl.config import ConfigError, EnvConfig
+from uav_marl.layout import Layout
+from uav_marl.vector import CHANNEL_AGENT, CONTINUOUS_AGENT, build_spaces
 
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor.pair_features)
-_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-
-
-# ---------------------------------------------------------------------------------------------
-# Action distributions: plain tensor math, so each can be checked by hand (tests/test_trainers_ppo.py)
-# ---------------------------------------------------------------------------------------------
-class CategoricalDist:
-    """One or more independent Categoricals over the last axis of ``logits`` (..., K, n).
-
-    For ``Discrete`` the factor axis K has length 1; for ``MultiDiscrete`` with equal ``nvec`` it
-    is one factor per entry. Log-probs and entropies are summed over the K factors.
-    """
-
-    def __init__(self, logits: torch.Tensor) -> None:
-        self.log_p = torch.log_softmax(logits, dim=-1)
-
-    def log_prob(self, action: torch.Tensor) -> torch.Tensor:
-        """(...) summed log-probability of integer actions (..., K)."""
-        return self.log_p.gather(-1, action.long().unsqueeze(-1)).squeeze(-1).sum(-1)
-
-    def entropy(self) -> torch.Tensor:
-        return -(self.log_p.exp() * self.log_p).sum(-1).sum(-1)
-
-    def sample(self, generator: torch.Generator | None) -> torch.Tensor:
-        probs = self.log_p.exp()
-        flat = probs.reshape(-1, probs.shape[-1])
-        return torch.multinomial(flat, 1, generator=generator).reshape(probs.shape[:-1])
-
-    def mode(self) -> torch.Tensor:
-        return self.log_p.argmax(-1)
-
-
-class RaggedCategoricalDist:
-    """Independent Categoricals with different sizes (a MultiDiscrete with unequal ``nvec``)."""
-
-    def __init__(self, logits: torch.Tensor, sizes: list[int]) -> None:
-        self.parts = [CategoricalDist(chunk.unsqueeze(-2)) for chunk in torch.split(logits, sizes, dim=-1)]
-
-    def log_prob(self, action: torch.Tensor) -> torch.Tensor:
-        return sum(d.log_prob(action[..., i:i + 1]) for i, d in enumerate(self.parts))
-
-    def entropy(self) -> torch.Tensor:
-        return sum(d.entropy() for d in self.parts)
-
-    def sample(self, generator: torch.Generator | None) -> torch.Tensor:
-        return torch.cat([d.sample(generator) for d in self.parts], dim=-1)
-
-    def mode(self) -> torch.Tensor:
-        return torch.cat([d.mode() for d in self.parts], dim=-1)
-
-
-class DiagGaussianDist:
-    """Diagonal Gaussian over the last axis; log-probs and entropies summed over dimensions.
-
-    ``squash`` (True: every dimension; a (D,) bool mask: those dimensions; None or False: none) makes
-    the env action of a squashed dimension a = tanh(u) for u ~ N(mu, sigma^2): samples and stored
-    actions are u, and the log-density of a is log N(u) - log(1 - tanh(u)^2) (the change of
-    variables). The correction depends on u alone, so PPO's ratios are those of the Gaussian; the
-    entropy of a is H(u) + E[log(1 - tanh(u)^2)], the expectation by 32-point Gauss-Hermite quadrature.
-    """
-
-    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor,
-                 squash: bool | torch.Tensor | None = None) -> None:
-        self.mean = mean
-        self.log_std = log_std.expand_as(mean)
-        self.squash = None if squash is None or squash is False else squash
-
-    def log_prob(self, action: torch.Tensor) -> torch.Tensor:
-        return self.log_prob_dims(action).sum(-1)
-
-    def log_prob_dims(self, action: torch.Tensor) -> torch.Tensor:
-        """(..., D) log-density of each dimension (they are independent)."""
-        z = (action - self.mean) * torch.exp(-self.log_std)
-        log_density = -0.5 * z * z - self.log_std - _HALF_LOG_2PI
-        if self.squash is None:
-            return log_density
-        return log_density - self._masked(_log_tanh_jacobian(action))
-
-    def entropy(self) -> torch.Tensor:
-        gaussian = 0.5 + _HALF_LOG_2PI + self.log_std
-        if self.squash is None:
-            return gaussian.sum(-1)
-        nodes, weights = _gauss_hermite(self.mean.dtype)
-        u = self.mean.unsqueeze(-1) + math.sqrt(2.0) * torch.exp(self.log_std).unsqueeze(-1) * nodes
-        expected_log_jacobian = (_log_tanh_jacobian(u) * weights).sum(-1) / math.sqrt(math.pi)
-        return (gaussian + self._masked(expected_log_jacobian)).sum(-1)
-
-    def _masked(self, per_dim: torch.Tensor) -> torch.Tensor:
-        """``per_dim`` on the squashed dimensions, 0 on the others."""
-        return per_dim if self.squash is True else torch.where(self.squash, per_dim, torch.zeros_like(per_dim))
-
-    def sample(self, generator: torch.Generator | None) -> torch.Tensor:
-        noise = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype)
-        return self.mean + torch.exp(self.log_std) * noise
-
-    def mode(self) -> torch.Tensor:
-        return self.mean
-
-
-def _log_tanh_jacobian(u: torch.Tensor) -> torch.Tensor:
-    """log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|."""
-    return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
-
-
-@functools.cache
-def _gauss_hermite(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """32-point Gauss-Hermite nodes and weights, computed once per dtype (entropy runs per minibatch)."""
-    nodes, weights = np.polynomial.hermite.hermgauss(32)
-    return torch.as_tensor(nodes, dtype=dtype), torch.as_tensor(weights, dtype=dtype)
-
-
-# ---------------------------------------------------------------------------------------------
-# Networks
-# ---------------------------------------------------------------------------------------------
-def layer_init(layer: nn.Linear, gain: float = math.sqrt(2.0)) -> nn.Linear:
-    """Orthogonal weights with ``gain``, zero bias (the standard PPO initialisation)."""
-    nn.init.orthogonal_(layer.weight, gain)
-    nn.init.zeros_(layer.bias)
-    return layer
-
-
-def mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> tuple[nn.Sequential, int]:
-    act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [layer_init(nn.Linear(in_dim, width)), act()]
-        in_dim = width
-    return nn.Sequential(*layers), in_dim
-
-
-def squash_mask(config: TrainConfig, dim: int, model_scale_dims: int = 0) -> bool | torch.Tensor | None:
-    """Which of a Box action's ``dim`` entries are tanh-squashed: all with ``squash_actions``, the
-    first ``model_scale_dims`` (the etas) with ``squash_model_scales``, else none."""
-    if config.squash_actions:
-        return True
-    if not (config.squash_model_scales and model_scale_dims):
-        return None
-    return torch.arange(dim) < model_scale_dims
-
-
-def initial_log_std(config: TrainConfig, dim: int, model_scale_dims: int = 0) -> torch.Tensor:
-    """(dim,) starting log std: ``log_std_init``, and ``model_scale_log_std_init`` on the first
-    ``model_scale_dims`` entries (the etas) where it is set."""
-    log_std = torch.full((dim,), float(config.log_std_init))
-    if config.model_scale_log_std_init is not None:
-        log_std[:model_scale_dims] = float(config.model_scale_log_std_init)
-    return log_std
-
-
-class Actor(nn.Module):
-    """MLP body and a head shaped by the action space; ``forward`` returns a distribution.
-
-    ``user_channels = (N, M)`` (the channel agent with ``channel_head: per_user``) replaces the
-    MultiDiscrete head by one small scorer shared by every (user, channel) pair: the logit of user n
-    on channel m (0 = not scheduled) is a function of the body's features of the whole observation and
-    of that pair's own numbers (its CNR entry, its CNR relative to the user's mean, the user's
-    remaining data, the channel's data-weighted CNR over all users). The observation must start with
-    the N remaining-data entries and the N x M CNR block, as the channel agent's does.
-    """
-
-    def __init__(self, obs_dim: int, action_space: spaces.Space, config: TrainConfig,
-                 user_channels: tuple[int, int] | None = None, initial_mean: np.ndarray | None = None,
-                 model_scale_dims: int = 0) -> None:
-        super().__init__()
-        self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
-        self.kind: str
-        self.state_dependent_std = False
-        if isinstance(action_space, spaces.Discrete):
-            self.kind, self.sizes = "categorical", [int(action_space.n)]
-            out = int(action_space.n)
-        elif isinstance(action_space, spaces.MultiDiscrete):
-            if action_space.nvec.ndim != 1:
-                raise ValueError("MultiDiscrete action spaces must be one-dimensional")
-            self.sizes = [int(n) for n in action_space.nvec]
-            self.kind = "categorical" if len(set(self.sizes)) == 1 else "ragged"
-            out = sum(self.sizes)
-        elif isinstance(action_space, spaces.Box):
-            if len(action_space.shape) != 1:
-                raise ValueError("Box action spaces must be one-dimensional")
-            self.kind = "gaussian"
-            dim = int(action_space.shape[0])
-            self.squash = squash_mask(config, dim, model_scale_dims)
-            out = dim
-            self.state_dependent_std = config.state_dependent_std
-            log_std = initial_log_std(config, dim, model_scale_dims)
-            if self.state_dependent_std:
-                self.log_std_head = layer_init(nn.Linear(width, dim), 0.01)
-                with torch.no_grad():
-                    self.log_std_head.bias.copy_(log_std)
-            else:
-                self.log_std = nn.Parameter(log_std)
-        else:
-            raise TypeError(f"unsupported action space {action_space!r}")
-        # Small last layer: the initial policy is close to uniform / zero-mean.
-        self.head = layer_init(nn.Linear(width, out), 0.01)
-        if initial_mean is not None:
-            if self.kind != "gaussian" or np.shape(initial_mean) != (out,):
-                raise ValueError(f"initial_mean: needs a Box action and shape ({out},), got {np.shape(initial_mean)}")
-            with torch.no_grad():
-                self.head.bias.copy_(torch.as_tensor(initial_mean, dtype=torch.float32))
-        self.user_channels = user_channels
-        if user_channels is not None:
-            n, m = user_channels
-            if self.kind != "categorical" or self.sizes != [m + 1] * n or obs_dim < n + n * m:
-                raise ValueError(f"channel_head per_user needs MultiDiscrete([M+1] * N) for (N, M) = {user_channels} "
-                                 "and an observation that starts with the remaining data and the CNR block")
-            self.pair_body, pair_width = mlp(width + PAIR_FEATURES, (32,), config.activation)
-            self.head = layer_init(nn.Linear(pair_width, 1), 0.01)
-
-    def forward(self, obs: torch.Tensor,
-                pairs: torch.Tensor | None = None) -> CategoricalDist | RaggedCategoricalDist | DiagGaussianDist:
-        """The policy at ``obs``; ``pairs`` are the per_user head's :meth:`pair_features` of ``obs`` if
-        the caller has them already (the update computes them once for the whole rollout)."""
-        features = self.body(obs)
-        if self.user_channels is not None:
-            return CategoricalDist(self._pair_logits(self.pair_features(obs) if pairs is None else pairs, features))
-        out = self.head(features)
-        if self.kind == "categorical":
-            return CategoricalDist(out.reshape(*out.shape[:-1], len(self.sizes), self.sizes[0]))
-        if self.kind == "ragged":
-            return RaggedCategoricalDist(out, self.sizes)
-        if self.state_dependent_std:
-            log_std = torch.clamp(self.log_std_head(features), LOG_STD_MIN, LOG_STD_MAX)
-        else:
-            # Kept in log_std_init's range: an entropy bonus or a large learning rate would raise it without
-            # bound, until exp(log_std) overflows and the actions are NaN (within the range, the identity).
-            log_std = torch.clamp(self.log_std, LOG_STD_LOW, LOG_STD_HIGH)
-        return DiagGaussianDist(out, log_std, squash=self.squash)
-
-    def pair_features(self, obs: torch.Tensor) -> torch.Tensor:
-        """(..., N, M + 1, PAIR_FEATURES) own numbers of every (user, channel) pair of the per_user head:
-        they depend on the observation alone, not on any parameter."""
-        n, m = self.user_channels
-        remaining = obs[..., :n]
-        cnr = obs[..., n:n + n * m].reshape(*obs.shape[:-1], n, m)
-        relative = cnr - cnr.mean(-1, keepdim=True)
-        channel_load = (remaining.unsqueeze(-1) * cnr).mean(-2, keepdim=True).expand_as(cnr)
-        zeros = torch.zeros_like(cnr[..., :1])
-        return torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
-                            torch.cat([zeros, channel_load], -1),
-                            remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
-                            torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
-
-    def _pair_logits(self, pairs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair.
-
-        The scorer's first layer acts on the concatenation [features, pair]; its product is split
-        into the features' part, computed once per observation, and the pair's part, so the
-        (N (M + 1))-fold product runs over PAIR_FEATURES inputs instead of width + PAIR_FEATURES.
-        It is the same function as ``pair_body(cat([features, pair]))`` (rounded differently)."""
-        linear, activation = self.pair_body
-        w_context, w_pair = linear.weight.split([features.shape[-1], PAIR_FEATURES], dim=1)
-        context = F.linear(features, w_context, linear.bias).unsqueeze(-2).unsqueeze(-2)
-        return self.head(activation(context + F.linear(pairs, w_pair))).squeeze(-1)
-
-
-class Critic(nn.Module):
-    """MLP value estimate: (...,) for one output, (..., outputs) for several."""
-
-    def __init__(self, obs_dim: int, config: TrainConfig, outputs: int = 1) -> None:
-        super().__init__()
-        self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
-        self.head = layer_init(nn.Linear(width, outputs), 1.0)
-        self.outputs = outputs
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.head(self.body(obs))
-        return out.squeeze(-1) if self.outputs == 1 else out
+#: Where a tanh-squashed power entry starts for initial_power 'max': tanh never reaches the top of
+#: [-1, 1], and tanh(3) = 0.995 is P_max to within 0.25%.
+SQUASHED_TOP = 3.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -650,3 +376,48 @@ class PPOLearner:
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])
         self._reset_buffer()
+
+
+# ---------------------------------------------------------------------------------------------
+# The factory: one agent's PPOLearner from the layout and the configs
+# ---------------------------------------------------------------------------------------------
+def initial_action_mean(train_config: TrainConfig, layout: Layout, agent: str, action_space: spaces.Space,
+                        num_users: int) -> np.ndarray | None:
+    """The starting mean of ``agent``'s Box action that ``initial_power`` asks for (None: zero)."""
+    entries = layout.power_entries(num_users).get(agent)
+    if train_config.initial_power == "mid" or entries is None:
+        return None
+    mean = np.zeros(action_space.shape, np.float32)
+    mean[entries] = SQUASHED_TOP if train_config.squash_actions else 1.0  # 1.0: the top of [-1, 1], P_max
+    return mean
+
+
+def make_ppo_learner(layout: Layout, agent: str, train_config: TrainConfig, env_config: EnvConfig,
+                     seed: int) -> PPOLearner:
+    """The PPOLearner of ``agent`` in ``layout`` on ``env_config``'s spaces, as ``train_config`` asks.
+
+    The continuous agent's first N action entries are the model scales eta_n (``model_scale_dims``;
+    with ``utility_advantage`` also its utility path); with ``channel_head: per_user`` the channel
+    agent gets the per-pair scorer; ``network: deepsets`` builds the per-user networks of
+    :mod:`trainers.per_user` instead of the MLPs. Network initialisation draws from torch's global
+    RNG: seed it first (:func:`trainers.loop.build_learners` does)."""
+    if layout.name != train_config.layout:
+        raise ValueError(f"layout: {layout.name!r} is not train_config.layout {train_config.layout!r}")
+    if agent not in layout.agents:
+        raise ValueError(f"agent: {agent!r} is not an agent of layout {layout.name!r}; expected one of "
+                         f"{list(layout.agents)}")
+    per_user = train_config.channel_head == "per_user" and agent == CHANNEL_AGENT
+    if per_user and env_config.channel_action != "multidiscrete":
+        raise ConfigError("channel_head: 'per_user' (the default) needs channel_action 'multidiscrete' (one choice "
+                          "per user); with the joint code use --set train.channel_head=mlp")
+    obs_spaces, act_spaces, _ = build_spaces(env_config, layout)
+    etas = env_config.num_users if agent == CONTINUOUS_AGENT else 0
+    utility_dims = etas if train_config.utility_advantage else 0
+    action_space = act_spaces[agent]
+    initial_mean = initial_action_mean(train_config, layout, agent, action_space, env_config.num_users)
+    networks = None if train_config.network == "mlp" else \
+        per_user_networks(agent, env_config, train_config, initial_mean, etas, bool(utility_dims))
+    return PPOLearner(obs_spaces[agent], action_space, train_config, seed=seed, utility_dims=utility_dims,
+                      user_channels=(env_config.num_users, env_config.num_channels)
+                      if per_user and networks is None else None,
+                      initial_mean=initial_mean, model_scale_dims=etas, networks=networks)
