@@ -412,3 +412,25 @@ def test_make_ppo_learner_fits_the_simulators_spaces(layout):
     with pytest.raises(ValueError, match="is not train_config.layout"):
         make_ppo_learner(layout_named("triple" if layout != "triple" else "ep"), "channel_agent",
                          TrainConfig(layout=layout), env_config, seed=1)
+
+
+def test_takes_utility_gives_the_utility_path_to_learners_with_utility_dims_only():
+    from trainers.learner import Learner, UtilityLearner, takes_utility
+
+    obs_space, box = spaces.Box(-1, 1, (2,), np.float32), spaces.Box(-1, 1, (4,), np.float32)
+    config = TrainConfig(hidden_sizes=(8,))
+    with_path = PPOLearner(obs_space, box, config, utility_dims=2)
+    without = PPOLearner(obs_space, box, config)
+    assert isinstance(with_path, UtilityLearner) and takes_utility(with_path)
+    assert isinstance(without, UtilityLearner) and not takes_utility(without)
+
+    class NoUtility:  # the Learner methods only: no utility_dims, no observe_utility
+        def act(self, obs): ...
+        def observe(self, reward, terminated, truncated, final_obs): ...
+        def update(self, next_obs, progress): ...
+        def predict(self, obs, deterministic=True, generator=None): ...
+        def state_dict(self): ...
+        def load_state_dict(self, state): ...
+
+    assert isinstance(NoUtility(), Learner) and not isinstance(NoUtility(), UtilityLearner)
+    assert not takes_utility(NoUtility())

@@ -42,14 +42,15 @@ from typing import Any, NoReturn
 import numpy as np
 import torch
 
-from trainers.learner import Learner
+from trainers.learner import Learner, takes_utility
 from trainers.ppo import PPOLearner
 from trainers.rundir import die_with_parent
 
 
 def observe_slot(learner: Learner, utility: tuple[np.ndarray, np.ndarray] | None, *outcome: Any) -> None:
-    """One slot's outcome for ``learner``: ``observe_utility(*utility)`` first where the learner takes
-    it (see trainers.learner), then ``observe(*outcome)``. One request, so one message to a worker."""
+    """One slot's outcome for ``learner``: ``observe_utility(*utility)`` first where it takes the
+    utility path (:func:`trainers.learner.takes_utility`; None otherwise), then ``observe(*outcome)``.
+    One request, so one message to a worker."""
     if utility is not None:
         learner.observe_utility(*utility)
     learner.observe(*outcome)
@@ -218,7 +219,7 @@ class LearnerGroup:
         """Every agent's :func:`observe_slot`: ``utility`` is (utility_weight, user_utility), given to the
         learners with ``utility_dims``; ``outcomes[agent]`` the arguments of its ``observe``. The
         workers' requests go first, so that they have done before the next :meth:`act` arrives."""
-        self._all("observe_slot", {agent: (utility if getattr(learner, "utility_dims", 0) else None,
+        self._all("observe_slot", {agent: (utility if takes_utility(learner) else None,
                                            *outcomes[agent]) for agent, learner in self.learners.items()})
 
     def update(self, next_obs: Mapping[str, np.ndarray], progress: float) -> dict[str, dict[str, float]]:
