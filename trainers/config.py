@@ -27,8 +27,9 @@ from uav_marl.config import spec as _spec
 from uav_marl.vector import LAYOUTS
 
 MAX_HIDDEN_LAYERS = 8
-# The range of the Gaussian heads' log std, at the start (log_std_init) and while learning (trainers.ppo).
-LOG_STD_LOW, LOG_STD_HIGH = -20.0, 2.0
+#: (low, high) of a Gaussian head's log std where it is a free parameter: the allowed log_std_init values,
+#: and the range the parameter is clamped to while learning (trainers.networks; the per-user networks).
+LOG_STD_BOUNDS = (-20.0, 2.0)
 
 
 @dataclass(frozen=True)
@@ -62,8 +63,8 @@ class TrainConfig:
     curriculum_data_fraction: float = _spec(0.5, "U of the training episodes at the start, as a fraction of "
                                             "the env's data_bits; it grows linearly to data_bits over the "
                                             "first curriculum_budget_fraction of the budget, so that the first, "
-                                            "random missions finish and the time reward has a gradient (1 = "
-                                            "off, the earlier behaviour; docs/training.md)", low=0,
+                                            "random missions finish and the time reward has a gradient (1: "
+                                            "no curriculum; docs/training.md)", low=0,
                                             low_open=True, high=1)
     curriculum_budget_fraction: float = _spec(0.2, "share of the budget (episodes or steps) after which the "
                                               "curriculum's U is the env's data_bits (relative to the budget, "
@@ -113,13 +114,13 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = _spec((64, 64), "hidden layer widths of every actor and critic MLP "
                                           f"(1 to {MAX_HIDDEN_LAYERS} layers)", low=1, high=1024)
     activation: str = _spec("tanh", "hidden activation", choices=("tanh", "relu"))
-    log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=LOG_STD_LOW,
-                                high=LOG_STD_HIGH)
+    log_std_init: float = _spec(-0.5, "initial log standard deviation of the Gaussian heads", low=LOG_STD_BOUNDS[0],
+                                high=LOG_STD_BOUNDS[1])
     model_scale_log_std_init: float | None = _spec(-2.3, "initial log standard deviation of the continuous "
                                                    "agent's N model-scale entries (eta): -2.3 is sigma 0.10 of "
                                                    "the [-1, 1] range, so the exploration noise does not pull "
                                                    "the mean to the bound eta = 1 (benchmarks/eta_bias.py); "
-                                                   "null: log_std_init", low=LOG_STD_LOW, high=LOG_STD_HIGH)
+                                                   "null: log_std_init", low=LOG_STD_BOUNDS[0], high=LOG_STD_BOUNDS[1])
     channel_head: str = _spec("per_user", "channel agent's head: 'mlp' (a linear layer per user and channel) or "
                               "'per_user' (one scorer shared by every user-channel pair; factorised channels only)",
                               choices=("mlp", "per_user"))
@@ -133,8 +134,8 @@ class TrainConfig:
                                            low=1, high=64)
     initial_power: str = _spec("max", "where the power dimensions' mean starts: 'max' (the head's bias at "
                                "the top of the range, P_max: the equal-power point, which the planner finds "
-                               "optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the "
-                               "earlier behaviour)", choices=("mid", "max"))
+                               "optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2)",
+                               choices=("mid", "max"))
     squash_actions: bool = _spec(False, "Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), "
                                  "instead of a Gaussian clipped into the space: reaches the bounds smoothly")
     squash_model_scales: bool = _spec(False, "the continuous agent's N model-scale entries (eta) alone are tanh(u), "

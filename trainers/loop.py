@@ -85,10 +85,9 @@ def keep_freed_memory() -> None:
 
     A PPO update allocates and frees the same few-MB tensors (the per_user head's pair activations
     and their gradients) hundreds of times. With glibc's adaptive defaults many of them are mmapped
-    or trimmed away on free, so each reuse page-faults again: about 10^4 minor faults per update at
-    the default TrainConfig, some 9% of the training time spent in the kernel. Fixed thresholds
-    (the mmap one at the cap glibc's adaptation would reach) leave peak memory as it was and no number
-    computed changes."""
+    or trimmed away on free, so each reuse page-faults again (docs/performance.md counts the faults).
+    Fixed thresholds (the mmap one at the cap glibc's adaptation would reach) leave peak memory as it
+    was and no number computed changes."""
     if not sys.platform.startswith("linux"):
         return
     try:

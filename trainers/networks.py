@@ -16,10 +16,12 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from trainers.config import LOG_STD_HIGH, LOG_STD_LOW, TrainConfig
+from trainers.config import LOG_STD_BOUNDS, TrainConfig
 from trainers.distributions import CategoricalDist, DiagGaussianDist, RaggedCategoricalDist
 
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+#: (low, high) the log-std head's output is clamped to with ``state_dependent_std`` (the free log-std
+#: parameter's range is trainers.config.LOG_STD_BOUNDS).
+HEAD_LOG_STD_BOUNDS = (-5.0, 2.0)
 PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor.pair_features)
 
 
@@ -131,11 +133,11 @@ class Actor(nn.Module):
         if self.kind == "ragged":
             return RaggedCategoricalDist(out, self.sizes)
         if self.state_dependent_std:
-            log_std = torch.clamp(self.log_std_head(features), LOG_STD_MIN, LOG_STD_MAX)
+            log_std = torch.clamp(self.log_std_head(features), *HEAD_LOG_STD_BOUNDS)
         else:
             # Kept in log_std_init's range: an entropy bonus or a large learning rate would raise it without
             # bound, until exp(log_std) overflows and the actions are NaN (within the range, the identity).
-            log_std = torch.clamp(self.log_std, LOG_STD_LOW, LOG_STD_HIGH)
+            log_std = torch.clamp(self.log_std, *LOG_STD_BOUNDS)
         return DiagGaussianDist(out, log_std, squash=self.squash)
 
     def pair_features(self, obs: torch.Tensor) -> torch.Tensor:

@@ -4,9 +4,9 @@ The learners of a layout are independent (each has its own networks, optimiser, 
 and observation statistics), so what one computes never depends on another's timing. The rollout
 loop asks every agent for its action and every agent for its update; :class:`LearnerGroup` sends
 each worker one message with the requests of its agents, does the main process's own agent in the
-meantime, then reads each worker's one answer. Python threads would not do: torch's small-tensor
-ops spend much of their time in Python with the GIL held, and two threads updating the hybrid
-layout's two learners took as long as one after the other.
+meantime, then reads each worker's one answer. Not Python threads: torch's small-tensor ops spend
+much of their time in Python with the GIL held, so two threads' updates would run one after the
+other (docs/performance.md).
 
 A worker's learners are copies of the main process's, made by ``fork`` when the run starts (after
 a checkpoint is restored); from then on the worker's copy is the one that acts, observes and
@@ -65,9 +65,8 @@ REQUESTS: dict[str, tuple[Callable[..., Any], bool]] = {
     "observe_slot": (observe_slot, False),
 }
 #: Seconds a process polls for the next message before it blocks (see _wait): long enough to cover a
-#: worker's wait for the next slot while the main process finishes the first agent's longer update
-#: (hybrid: the channel agent's update takes about 20 ms more than the continuous agent's). Measured,
-#: hybrid, 4 alternating pairs: 17.0k env-steps/s (median) with 2 ms, 18.2k with 20 ms.
+#: worker's wait for the next slot while the main process finishes the first agent's update, the
+#: longer one in the hybrid layout (docs/performance.md compares it with a shorter spin).
 SPIN_S = 0.02
 
 

@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from trainers.config import LOG_STD_HIGH, LOG_STD_LOW, TrainConfig
+from trainers.config import LOG_STD_BOUNDS, TrainConfig
 from trainers.distributions import CategoricalDist, DiagGaussianDist
 from trainers.networks import PAIR_FEATURES, initial_log_std, layer_init, mlp
 from uav_marl.actions import CHANNEL_AGENT, POWER_AGENT
@@ -191,11 +191,11 @@ class PerUserActor(nn.Module):
             return CategoricalDist(self.head(activation(hidden)).squeeze(-1))
         n = z.shape[-2]
         user_mean = self.user_head(z).transpose(-1, -2).reshape(*z.shape[:-2], self.per_user * n)
-        log_std = torch.clamp(self.user_log_std, LOG_STD_LOW, LOG_STD_HIGH).repeat_interleave(n)
+        log_std = torch.clamp(self.user_log_std, *LOG_STD_BOUNDS).repeat_interleave(n)
         if self.globals:
             pooled = torch.cat([z.mean(-2), glob], -1)
             user_mean = torch.cat([user_mean, self.global_head(pooled)], -1)
-            log_std = torch.cat([log_std, torch.clamp(self.global_log_std, LOG_STD_LOW, LOG_STD_HIGH)])
+            log_std = torch.cat([log_std, torch.clamp(self.global_log_std, *LOG_STD_BOUNDS)])
         return DiagGaussianDist(user_mean, log_std, squash=self.squash)
 
 
