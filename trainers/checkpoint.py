@@ -14,7 +14,12 @@ must be finite and the loop counters must be consistent.
 
 numpy arrays are stored as tensors (tagged), because the safe unpickler only rebuilds tensors and
 plain Python containers. Any failure to read or fit a checkpoint is a :class:`CheckpointError` with a
-one-line message. torch is imported where a checkpoint is written or read, so that the command line
+one-line message.
+
+This module owns the checkpoint: its payload (:func:`checkpoint_payload`), writing and reading it,
+its verification, and the resume rules: which configuration a resumed run takes
+(:func:`configs_from_checkpoint`) and what may differ from it (:data:`RESUMABLE_CHANGES`,
+:func:`check_compatible`). torch is imported where a checkpoint is written or read, so that the command line
 can name the run directory's files and errors on an install without torch.
 """
 
@@ -35,11 +40,17 @@ from typing import Any
 
 import numpy as np
 
+from trainers.config import TrainConfig
+from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
+
 FORMAT = "uav-marl-native"
 VERSION = 2  # 2: a sha256 digest; histories in the run directory's CSVs, not in the checkpoint
 EVALUATION_NAME = "evaluation.json"  # what uav-marl evaluate writes into a run directory
 CHECKPOINT_NAME = "checkpoint.pt"
 _NDARRAY = "__ndarray__"
+#: TrainConfig fields a resumed run may change: the budget, how often it checkpoints, and
+#: learner_workers, which changes no number computed (trainers.parallel).
+RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every", "learner_workers")
 
 
 class CheckpointError(RuntimeError):
@@ -330,3 +341,42 @@ def is_native_checkpoint(path: str | Path) -> bool:
     except CheckpointError:
         return False
     return True
+
+
+# ---------------------------------------------------------------------------------------------
+# The payload and the resume rules
+# ---------------------------------------------------------------------------------------------
+def checkpoint_payload(train_config: TrainConfig, env_config: EnvConfig, agents: tuple[str, ...], *,
+                       policy_scope: dict[str, Any], learners: dict[str, dict[str, Any]], loop: dict[str, Any],
+                       env: Any, torch_rng: Any) -> dict[str, Any]:
+    """A native checkpoint's payload (the module docstring lists its entries), for :func:`save_checkpoint`:
+    ``learners`` the learners' state dicts, ``loop`` :meth:`RunState.to_payload`, ``env`` the stored
+    simulator state(s), ``torch_rng`` torch's global RNG state."""
+    return {"format": FORMAT, "version": VERSION, "train_config": as_dict(train_config),
+            "env_config": as_dict(env_config), "agents": list(agents), "policy_scope": policy_scope,
+            "learners": learners, "loop": loop, "env": env, "torch_rng": torch_rng}
+
+
+def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_config: EnvConfig) -> None:
+    """CheckpointError unless the checkpoint was made with these configs (budget changes allowed). A
+    field the checkpoint lacks (added to TrainConfig since) counts as its default, which trains as before."""
+    saved_train = {**as_dict(TrainConfig()), **checkpoint["train_config"]}
+    now_train = as_dict(train_config)
+    diffs = [k for k in sorted(set(saved_train) | set(now_train))
+             if k not in RESUMABLE_CHANGES and saved_train.get(k) != now_train.get(k)]
+    saved_env, now_env = dict(checkpoint["env_config"]), as_dict(env_config)
+    diffs += [f"env.{k}" for k in sorted(set(saved_env) | set(now_env)) if saved_env.get(k) != now_env.get(k)]
+    if diffs:
+        raise CheckpointError(f"checkpoint {checkpoint['path']} was made with a different configuration "
+                              f"({', '.join(diffs[:8])}{', ...' if len(diffs) > 8 else ''}); resume with the "
+                              f"run's own config")
+
+
+def configs_from_checkpoint(checkpoint: dict[str, Any]) -> tuple[TrainConfig, EnvConfig]:
+    """The TrainConfig and EnvConfig stored in a checkpoint (CheckpointError if they no longer validate)."""
+    try:
+        return (from_mapping(TrainConfig, checkpoint["train_config"]),
+                from_mapping(EnvConfig, checkpoint["env_config"]))
+    except (ConfigError, TypeError) as err:
+        raise CheckpointError(f"checkpoint {checkpoint['path']} holds a configuration this version cannot "
+                              f"read: {err}") from None

@@ -18,7 +18,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, WriteError, load_checkpoint
+from trainers.checkpoint import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    WriteError,
+    configs_from_checkpoint,
+    load_checkpoint,
+)
 from trainers.config import (
     RLLIB_BASE_VALUES,
     TrainConfig,
@@ -29,7 +35,7 @@ from trainers.config import (
 )
 from trainers.memory_bound import check_rollout_memory
 from trainers.rllib.checkpoints import is_checkpoint, read_checkpoint_meta
-from trainers.rundir import LOCK_NAME, DirectoryInUse, directory_problem, hold_directory, in_use_message, lock_holder
+from trainers.rundir import LOCK_NAME, DirectoryInUse, directory_problem, hold_directory
 from uav_marl import __version__
 from uav_marl.cli import CommandError, CommandParser, baseline_main
 from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml
@@ -155,8 +161,9 @@ def _holds_run(out: Path, backend: str) -> bool:
 
 
 def resume_dir(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Path:
-    """The run directory of ``--resume`` (--out), after the resume rules of both backends: --out must
-    hold a checkpoint, and only --episodes / --steps (and, natively, RESUME_SET_FIELDS) may change."""
+    """The run directory of ``--resume`` (--out): it needs --out, and only --episodes / --steps (and,
+    natively, RESUME_SET_FIELDS) may change (:func:`check_resumable` checks, with it held, that it
+    holds a checkpoint)."""
     if not args.out:
         parser.error("--resume needs --out RUN_DIR (the run to continue)")
     explicit = _given(args, CONFIG_FLAGS) + (["--set"] if args.set and args.backend == "rllib" else [])
@@ -164,12 +171,15 @@ def resume_dir(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Pat
         parser.error(f"--resume continues the run with its own configuration; drop {', '.join(explicit)} "
                      f"(only --episodes/--steps may extend the budget)")
     resume_settings(args.set)  # refused before the directory is held
-    out = Path(args.out)
-    # A mistyped RUN_DIR must not quietly start a fresh full-budget run.
+    return Path(args.out)
+
+
+def check_resumable(args: argparse.Namespace, parser: argparse.ArgumentParser, out: Path) -> None:
+    """``--resume`` needs a checkpoint of its backend in ``out``: a mistyped RUN_DIR must not quietly
+    start a fresh full-budget run."""
     if not _holds_run(out, args.backend):
         what = "RLlib checkpoint" if args.backend == "rllib" else CHECKPOINT_NAME
         parser.error(f"--resume: no {what} in {out}; check the path, or drop --resume to start anew")
-    return out
 
 
 def resumed_run(args: argparse.Namespace, out: Path) -> tuple[TrainConfig, EnvConfig, dict[str, Any] | None]:
@@ -181,8 +191,6 @@ def resumed_run(args: argparse.Namespace, out: Path) -> tuple[TrainConfig, EnvCo
         train_config, env_config = from_mapping(TrainConfig, meta["train_config"]), from_mapping(EnvConfig,
                                                                                                  meta["env_config"])
     else:
-        from trainers.loop import configs_from_checkpoint
-
         checkpoint = load_checkpoint(out)
         train_config, env_config = configs_from_checkpoint(checkpoint)
         print(f"resuming {out} from update {int(checkpoint['loop']['update'])} "
@@ -229,13 +237,6 @@ def train_main(argv: Sequence[str]) -> int:
         parser.error(f"{', '.join(_given(args, RLLIB_FLAGS))}: only with --backend rllib")
     if args.resume and args.force:
         parser.error("--force starts anew and --resume continues: give one")
-    if args.out:
-        holder = lock_holder(Path(args.out))
-        if holder is not None:  # a directory in use is reported as that, whatever it holds at the moment
-            raise DirectoryInUse(in_use_message(Path(args.out), holder, "run directory"))
-    # A directory is refused before it is held, so that it is left as it was (no lock file, its *.tmp files
-    # kept). What it holds is then checked again, and the checkpoint to resume read, with it held: a run
-    # that started there in between is seen, and none can replace the checkpoint while it is read.
     if args.resume:
         out = resume_dir(args, parser)
     else:
@@ -243,17 +244,18 @@ def train_main(argv: Sequence[str]) -> int:
         if args.backend == "native":
             check_rollout_memory(train_config, env_config)  # before the run directory is made
         out = Path(args.out) if args.out else default_run_dir(args.backend, train_config)
-        check_new_run_dir(args, parser, out)
     problem = directory_problem(out)
     if problem:
         raise CommandError(f"--out: {out} {problem}")
-    announce_start(out, args.backend, args.quiet)
-    with hold_directory(out):
+    # What the directory holds is checked once, with it held (DirectoryInUse first if another run holds
+    # it): a run that starts there meanwhile is seen, none can replace the checkpoint while it is read,
+    # and a refused directory is left as it was (no lock file, its *.tmp files kept).
+    rule = check_resumable if args.resume else check_new_run_dir
+    with hold_directory(out, check=lambda held: rule(args, parser, held)):
+        announce_start(out, args.backend, args.quiet)
         checkpoint = None
         if args.resume:
             train_config, env_config, checkpoint = resumed_run(args, out)
-        else:
-            check_new_run_dir(args, parser, out)
         if args.backend == "rllib":
             from trainers.rllib.launch import launch
 
@@ -274,14 +276,13 @@ def default_run_dir(backend: str, train_config: TrainConfig) -> Path:
 
 def train_native(train_config: TrainConfig, env_config: EnvConfig, out: Path, *,
                  checkpoint: dict[str, Any] | None, progress: bool) -> int:
-    """Train with the native loop (resuming from ``checkpoint``, read from ``out``, if given) and
-    print what it did."""
+    """Train with the native loop in ``out``, which the caller holds (resuming from ``checkpoint``, read
+    from ``out``, if given), and print what it did."""
     start = time.perf_counter()
     try:
         from trainers import loop
 
-        result = loop.train(train_config, env_config, out_dir=out, resume=checkpoint is not None,
-                            progress=progress, checkpoint=checkpoint)
+        result = loop.train_held(train_config, env_config, out, checkpoint, progress=progress)
     except KeyboardInterrupt:
         print(interrupted_message(out), file=sys.stderr)
         return 130

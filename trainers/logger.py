@@ -1,20 +1,25 @@
 """What a native run writes besides its checkpoint: ``metrics.csv`` (one row per update),
 ``episodes.csv`` (one row per finished episode), TensorBoard events under ``tb/``, ``config.yaml``
-and the progress bar."""
+and the progress bar; and the rows themselves (:class:`EpisodeRow`, :class:`EpisodeTracker`,
+:func:`update_row`)."""
 
 from __future__ import annotations
 
 import csv
 import io
 import math
+from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 import yaml
 
-from trainers.checkpoint import CheckpointError, WriteError, atomic_write_text, os_error_text
+from trainers.checkpoint import CheckpointError, RunState, WriteError, atomic_write_text, os_error_text
 from trainers.config import TrainConfig
 from uav_marl.config import EnvConfig, as_dict
+
+RECENT_EPISODES = 100  # the window of finished episodes the progress bar reports
 
 
 def episode_fields(agents: tuple[str, ...]) -> list[str]:
@@ -190,3 +195,78 @@ def write_run_config(out_dir: Path, train_config: TrainConfig, env_config: EnvCo
     data = as_dict(train_config)
     data["env"] = as_dict(env_config)
     atomic_write_text(out_dir / "config.yaml", yaml.safe_dump(data, sort_keys=False))
+
+
+class EpisodeRow(NamedTuple):
+    """One finished episode: a row of episodes.csv and an entry of the history."""
+
+    episode: int
+    global_step: int
+    mission_time_s: float
+    success: bool
+    returns: tuple[float, ...]  # per agent, in agent order, undiscounted, env units
+
+    def csv_row(self) -> list[Any]:
+        return [self.episode, self.global_step, self.mission_time_s, self.success, *self.returns]
+
+
+class EpisodeTracker:
+    """The running episodes' returns (one per copy and agent), the history of finished episodes
+    and the window of recent ones that the progress bar shows."""
+
+    def __init__(self, state: RunState, agents: tuple[str, ...]) -> None:
+        self.state = state
+        self.agents = agents
+        self.recent_time = deque(state.history["mission_time_s"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
+        self.recent_success = deque(state.history["success"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
+
+    @staticmethod
+    def empty_history(agents: tuple[str, ...]) -> dict[str, list]:
+        return {key: [] for key in episode_fields(agents)}
+
+    def add_rewards(self, rewards: dict[str, np.ndarray]) -> None:
+        for a in self.agents:
+            self.state.ep_return[a] += rewards[a]
+
+    def finish(self, done: np.ndarray, info: dict[str, np.ndarray]) -> list[EpisodeRow]:
+        """Record the episodes of the copies in ``done`` (which just ended) and restart their returns."""
+        state, rows = self.state, []
+        for i in np.flatnonzero(done):
+            row = EpisodeRow(state.episodes, state.global_step, float(info["mission_time_s"][i]),
+                             bool(info["success"][i]), tuple(float(state.ep_return[a][i]) for a in self.agents))
+            for key, value in zip(state.history, row.csv_row(), strict=True):
+                state.history[key].append(value)
+            rows.append(row)
+            self.recent_time.append(row.mission_time_s)
+            self.recent_success.append(row.success)
+            state.episodes += 1
+        for a in self.agents:
+            state.ep_return[a][done] = 0.0
+        return rows
+
+    def progress_text(self, steps_per_s: float) -> str:
+        if not self.recent_time:
+            return f"{steps_per_s:.0f} steps/s"
+        return (f"{steps_per_s:.0f} steps/s, T {np.mean(self.recent_time):.1f} s, "
+                f"success {np.mean(self.recent_success):.0%}")
+
+
+def update_row(state: RunState, finished: list[EpisodeRow], agents: tuple[str, ...], wall_time_s: float,
+               steps_per_s: float, metrics: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The metrics.csv row of an update: counters, the episodes that finished during its rollout
+    (means; NaN if none) and each learner's update metrics."""
+    def mean_or_nan(values: list[float]) -> float:
+        return float(np.mean(values)) if finished else math.nan
+
+    row: dict[str, float] = {
+        "update": state.update, "global_step": state.global_step, "episodes": state.episodes,
+        "wall_time_s": wall_time_s, "steps_per_s": steps_per_s,
+        "charts/mission_time_s": mean_or_nan([r.mission_time_s for r in finished]),
+        "charts/success_rate": mean_or_nan([r.success for r in finished]),
+    }
+    for j, a in enumerate(agents):
+        row[f"charts/return/{a}"] = mean_or_nan([r.returns[j] for r in finished])
+    for a in agents:
+        for key, value in metrics[a].items():
+            row[f"losses/{a}/{key}"] = float(value)
+    return row

@@ -15,26 +15,24 @@ same step. Every ``rollout_steps`` slots each learner updates on its own data.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
-import math
 import sys
 import time
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
 
 from trainers.checkpoint import (
     CHECKPOINT_NAME,
-    FORMAT,
-    VERSION,
     CheckpointError,
     RunState,
+    check_compatible,
+    checkpoint_payload,
+    configs_from_checkpoint,
     discard_previous_run,
     from_storable,
     load_checkpoint,
@@ -43,22 +41,25 @@ from trainers.checkpoint import (
 )
 from trainers.config import TrainConfig
 from trainers.learner import Learner
-from trainers.logger import RunLogger, episode_fields, logged_rows, progress_bar, write_run_config
+from trainers.logger import (
+    EpisodeRow,
+    EpisodeTracker,
+    RunLogger,
+    logged_rows,
+    progress_bar,
+    update_row,
+    write_run_config,
+)
 from trainers.memory_bound import check_rollout_memory
 from trainers.parallel import LearnerGroup
 from trainers.policy_scope import policy_scope
 from trainers.ppo import make_ppo_learner
 from trainers.rundir import hold_directory
 from uav_marl.actions import Policy
-from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
+from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.curriculum import DataCurriculum
 from uav_marl.layout import layout_named
 from uav_marl.vector import UAVSemComVector
-
-# Fields that may differ between a checkpoint and the run resuming it.
-#: learner_workers changes no number computed (trainers.parallel), so a run may resume with another.
-RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every", "learner_workers")
-RECENT_EPISODES = 100
 
 
 # ---------------------------------------------------------------------------------------------
@@ -180,81 +181,6 @@ class TrainResult:
 # ---------------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------------
-class EpisodeRow(NamedTuple):
-    """One finished episode: a row of episodes.csv and an entry of the history."""
-
-    episode: int
-    global_step: int
-    mission_time_s: float
-    success: bool
-    returns: tuple[float, ...]  # per agent, in agent order, undiscounted, env units
-
-    def csv_row(self) -> list[Any]:
-        return [self.episode, self.global_step, self.mission_time_s, self.success, *self.returns]
-
-
-class EpisodeTracker:
-    """The running episodes' returns (one per copy and agent), the history of finished episodes
-    and the window of recent ones that the progress bar shows."""
-
-    def __init__(self, state: RunState, agents: tuple[str, ...]) -> None:
-        self.state = state
-        self.agents = agents
-        self.recent_time = deque(state.history["mission_time_s"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
-        self.recent_success = deque(state.history["success"][-RECENT_EPISODES:], maxlen=RECENT_EPISODES)
-
-    @staticmethod
-    def empty_history(agents: tuple[str, ...]) -> dict[str, list]:
-        return {key: [] for key in episode_fields(agents)}
-
-    def add_rewards(self, rewards: dict[str, np.ndarray]) -> None:
-        for a in self.agents:
-            self.state.ep_return[a] += rewards[a]
-
-    def finish(self, done: np.ndarray, info: dict[str, np.ndarray]) -> list[EpisodeRow]:
-        """Record the episodes of the copies in ``done`` (which just ended) and restart their returns."""
-        state, rows = self.state, []
-        for i in np.flatnonzero(done):
-            row = EpisodeRow(state.episodes, state.global_step, float(info["mission_time_s"][i]),
-                             bool(info["success"][i]), tuple(float(state.ep_return[a][i]) for a in self.agents))
-            for key, value in zip(state.history, row.csv_row(), strict=True):
-                state.history[key].append(value)
-            rows.append(row)
-            self.recent_time.append(row.mission_time_s)
-            self.recent_success.append(row.success)
-            state.episodes += 1
-        for a in self.agents:
-            state.ep_return[a][done] = 0.0
-        return rows
-
-    def progress_text(self, steps_per_s: float) -> str:
-        if not self.recent_time:
-            return f"{steps_per_s:.0f} steps/s"
-        return (f"{steps_per_s:.0f} steps/s, T {np.mean(self.recent_time):.1f} s, "
-                f"success {np.mean(self.recent_success):.0%}")
-
-
-def update_row(state: RunState, finished: list[EpisodeRow], agents: tuple[str, ...], wall_time_s: float,
-               steps_per_s: float, metrics: dict[str, dict[str, float]]) -> dict[str, float]:
-    """The metrics.csv row of an update: counters, the episodes that finished during its rollout
-    (means; NaN if none) and each learner's update metrics."""
-    def mean_or_nan(values: list[float]) -> float:
-        return float(np.mean(values)) if finished else math.nan
-
-    row: dict[str, float] = {
-        "update": state.update, "global_step": state.global_step, "episodes": state.episodes,
-        "wall_time_s": wall_time_s, "steps_per_s": steps_per_s,
-        "charts/mission_time_s": mean_or_nan([r.mission_time_s for r in finished]),
-        "charts/success_rate": mean_or_nan([r.success for r in finished]),
-    }
-    for j, a in enumerate(agents):
-        row[f"charts/return/{a}"] = mean_or_nan([r.returns[j] for r in finished])
-    for a in agents:
-        for key, value in metrics[a].items():
-            row[f"losses/{a}/{key}"] = float(value)
-    return row
-
-
 class TrainingRun:
     """One call of :func:`train`: the learners, the simulator, the loop state and the logs."""
 
@@ -389,16 +315,12 @@ class TrainingRun:
         if self.out is None:
             return
         self.logger.flush()
-        payload = {
-            "format": FORMAT, "version": VERSION,
-            "train_config": as_dict(self.cfg), "env_config": as_dict(self.env_config), "agents": list(self.agents),
-            "policy_scope": scope_of(self.cfg, self.env_config),
-            "learners": self.group.state_dicts(),
-            "loop": self.state.to_payload(self.wall_time_s()),
-            "env": (to_storable(self.sim.get_state()) if len(self.sims) == 1 else
-                    [to_storable(sim.get_state()) for sim in self.sims]),
-            "torch_rng": torch.get_rng_state(),
-        }
+        payload = checkpoint_payload(
+            self.cfg, self.env_config, self.agents, policy_scope=scope_of(self.cfg, self.env_config),
+            learners=self.group.state_dicts(), loop=self.state.to_payload(self.wall_time_s()),
+            env=(to_storable(self.sim.get_state()) if len(self.sims) == 1 else
+                 [to_storable(sim.get_state()) for sim in self.sims]),
+            torch_rng=torch.get_rng_state())
         if len(self.sims) > 1:
             payload["paused"] = [None if entry is None else to_storable({"obs": entry[0], "ep_return": entry[1]})
                                  for entry in self.paused]
@@ -414,7 +336,7 @@ class TrainingRun:
 
 def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_dir: str | Path | None = None,
           resume: bool = False, progress: bool = False, learners: Mapping[str, Learner] | None = None,
-          stop_after_updates: int | None = None, checkpoint: dict[str, Any] | None = None) -> TrainResult:
+          stop_after_updates: int | None = None) -> TrainResult:
     """Train one learner per agent of ``train_config.layout`` on ``env_config``.
 
     For the whole process, this sets torch's intra-op threads (``torch_threads``) and glibc's malloc
@@ -423,35 +345,42 @@ def train(train_config: TrainConfig, env_config: EnvConfig | None = None, out_di
     Args:
         train_config: hyperparameters and budget.
         env_config: the system (defaults if None).
-        out_dir: run directory for logs and checkpoints; None keeps everything in memory.
+        out_dir: run directory for logs and checkpoints, held for the call (DirectoryInUse if another
+            run holds it); None keeps everything in memory.
         resume: continue from ``out_dir/checkpoint.pt`` (the configs must match the checkpoint's,
-            except the budget and ``checkpoint_every``); starts fresh if there is no checkpoint yet.
+            except :data:`~trainers.checkpoint.RESUMABLE_CHANGES`); starts fresh if there is no
+            checkpoint yet.
         progress: show a tqdm progress bar on stderr.
         learners: replace some agents' PPOLearners by your own objects (see trainers.learner).
         stop_after_updates: stop (with a checkpoint) after this many updates in this call, whatever
             the budget; for tests and for splitting a run.
-        checkpoint: with ``resume``, the checkpoint of ``out_dir`` if the caller has read it already
-            (``uav-marl train --resume`` reads it for the configs), so that it is not read twice.
     """
-    cfg = train_config
-    env_config = env_config if env_config is not None else EnvConfig()
     out = Path(out_dir) if out_dir is not None else None
-    check_rollout_memory(cfg, env_config)  # before the run directory is made and anything allocated
-    torch.set_num_threads(cfg.torch_threads)
-    keep_freed_memory()
-    if not resume:
-        checkpoint = None
-    elif out is None:
+    if resume and out is None:
         raise ValueError("resume needs out_dir")
-    # One writer per run directory (DirectoryInUse for a second process); SIGTERM cleans up *.tmp. The
-    # checkpoint is read with the directory held, so that no other run can replace it in between.
-    with hold_directory(out) if out is not None else contextlib.nullcontext():
-        if resume and checkpoint is None and (out / CHECKPOINT_NAME).exists():
-            checkpoint = load_checkpoint(out)
-        if checkpoint is not None:
-            check_compatible(checkpoint, cfg, env_config)
-        return _run_to_budget(TrainingRun(cfg, env_config, out, learners, checkpoint), progress,
-                              stop_after_updates)
+    # Before the run directory is made and anything allocated.
+    check_rollout_memory(train_config, env_config if env_config is not None else EnvConfig())
+    if out is None:
+        return train_held(train_config, env_config, None, None, progress, learners, stop_after_updates)
+    # One writer per run directory; SIGTERM cleans up *.tmp. The checkpoint is read with the directory
+    # held, so that no other run can replace it in between.
+    with hold_directory(out):
+        checkpoint = load_checkpoint(out) if resume and (out / CHECKPOINT_NAME).exists() else None
+        return train_held(train_config, env_config, out, checkpoint, progress, learners, stop_after_updates)
+
+
+def train_held(train_config: TrainConfig, env_config: EnvConfig | None, out: Path | None,
+               checkpoint: dict[str, Any] | None, progress: bool = False,
+               learners: Mapping[str, Learner] | None = None, stop_after_updates: int | None = None) -> TrainResult:
+    """:func:`train` for a caller that holds the run directory ``out`` already (``uav-marl train``, see
+    :func:`trainers.rundir.hold_directory`) and has read the checkpoint to resume from (None: a new run)."""
+    env_config = env_config if env_config is not None else EnvConfig()
+    torch.set_num_threads(train_config.torch_threads)
+    keep_freed_memory()
+    if checkpoint is not None:
+        check_compatible(checkpoint, train_config, env_config)
+    return _run_to_budget(TrainingRun(train_config, env_config, out, learners, checkpoint), progress,
+                          stop_after_updates)
 
 
 def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | None) -> TrainResult:
@@ -481,31 +410,6 @@ def _run_to_budget(run: TrainingRun, progress: bool, stop_after_updates: int | N
         finally:
             run.logger.close()
     return run.result()
-
-
-def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_config: EnvConfig) -> None:
-    """CheckpointError unless the checkpoint was made with these configs (budget changes allowed). A
-    field the checkpoint lacks (added to TrainConfig since) counts as its default, which trains as before."""
-    saved_train = {**as_dict(TrainConfig()), **checkpoint["train_config"]}
-    now_train = as_dict(train_config)
-    diffs = [k for k in sorted(set(saved_train) | set(now_train))
-             if k not in RESUMABLE_CHANGES and saved_train.get(k) != now_train.get(k)]
-    saved_env, now_env = dict(checkpoint["env_config"]), as_dict(env_config)
-    diffs += [f"env.{k}" for k in sorted(set(saved_env) | set(now_env)) if saved_env.get(k) != now_env.get(k)]
-    if diffs:
-        raise CheckpointError(f"checkpoint {checkpoint['path']} was made with a different configuration "
-                              f"({', '.join(diffs[:8])}{', ...' if len(diffs) > 8 else ''}); resume with the "
-                              f"run's own config")
-
-
-def configs_from_checkpoint(checkpoint: dict[str, Any]) -> tuple[TrainConfig, EnvConfig]:
-    """The TrainConfig and EnvConfig stored in a checkpoint (CheckpointError if they no longer validate)."""
-    try:
-        return (from_mapping(TrainConfig, checkpoint["train_config"]),
-                from_mapping(EnvConfig, checkpoint["env_config"]))
-    except (ConfigError, TypeError) as err:
-        raise CheckpointError(f"checkpoint {checkpoint['path']} holds a configuration this version cannot "
-                              f"read: {err}") from None
 
 
 def load_learners(path: str | Path) -> tuple[dict[str, Learner], TrainConfig, EnvConfig]:

@@ -23,16 +23,15 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 LOCK_NAME = ".lock"
 SIGTERM_EXIT_STATUS = 128 + signal.SIGTERM  # what a shell reports for a process ended by SIGTERM
 _PR_SET_PDEATHSIG = 1  # from linux/prctl.h
 
-# Directories this process holds, with their lock files' descriptors: a nested hold (train() inside
-# `uav-marl train`, which holds the directory first) must not lock itself out (flock locks of two opens
-# of one file conflict), and a forked child closes its copies of them.
+# Directories this process holds, with their lock files' descriptors: lock_holder does not report this
+# process, and a forked child closes its copies of them.
 _held: dict[Path, int] = {}
 
 
@@ -98,18 +97,33 @@ def in_use_message(directory: Path, pid: int, what: str) -> str:
 
 
 @contextlib.contextmanager
-def hold_directory(directory: str | Path, what: str = "run directory",
-                   folders: tuple[str, ...] = ()) -> Iterator[Path]:
+def hold_directory(directory: str | Path, what: str = "run directory", folders: tuple[str, ...] = (),
+                   check: Callable[[Path], None] | None = None) -> Iterator[Path]:
     """Hold ``directory`` (created if missing) for the block: DirectoryInUse at once if another
-    process holds it; SIGTERM becomes SystemExit(143) in the block; at its end, the ``*.tmp`` files of
-    ``directory`` and of its subfolders ``folders`` are removed."""
+    process (or another hold in this one) holds it; SIGTERM becomes SystemExit(143) in the block; at
+    its end, the ``*.tmp`` files of ``directory`` and of its subfolders ``folders`` are removed.
+
+    ``check(directory)`` runs once the lock is taken, so that what it sees cannot change before the
+    block: if it raises, the directory is left as it was (no lock file where there was none, a
+    directory made here removed again, its ``*.tmp`` files kept) and the error propagates."""
     directory = Path(directory)
+    made = not directory.exists()
     directory.mkdir(parents=True, exist_ok=True)
-    key = directory.resolve()
-    if key in _held:
-        yield directory
-        return
+    had_lock_file = (directory / LOCK_NAME).exists()
     fd = _lock(directory, what)
+    if check is not None:
+        try:
+            check(directory)
+        except BaseException:
+            if not had_lock_file:
+                with contextlib.suppress(OSError):
+                    (directory / LOCK_NAME).unlink()  # still held, as at the end of the block
+            os.close(fd)
+            if made:
+                with contextlib.suppress(OSError):
+                    directory.rmdir()
+            raise
+    key = directory.resolve()
     _held[key] = fd
     try:
         with _sigterm_unwinds():

@@ -89,18 +89,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     if args.name == "generalisation":
         return _generalisation(args)
     if args.name == "report":
-        overrides = {"quick": args.quick, "seeds": args.seeds, "train_episodes": args.episodes,
-                     "eval_episodes": args.eval_episodes}
-        try:
-            text = (claims_markdown(evaluate_claims(args.out, **overrides)) + "\n## Measured points\n\n"
-                    + figure_tables(args.out, **overrides))
-        except ConfigError as err:
-            print(f"config error: {err}", file=sys.stderr)
-            return 2
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "claims.md").write_text(text)
-        print(text, end="")
-        return 0
+        return _report(args)
     names = EXPERIMENTS if args.name == "all" else (args.name,)
     status = 0
     for name in names:
@@ -144,6 +133,22 @@ def _sweep(args: argparse.Namespace, name: str, experiment: Experiment, out_dir:
           f"{report['reused']} copied from sibling experiments, "
           f"{len(report['failures'])} failed, {report['elapsed_s']:.1f} s; {wrote}")
     return 1 if report["failures"] else 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    """``uav-marl experiment report``: claims.md from the results in --out, also printed."""
+    overrides = {"quick": args.quick, "seeds": args.seeds, "train_episodes": args.episodes,
+                 "eval_episodes": args.eval_episodes}
+    try:
+        text = (claims_markdown(evaluate_claims(args.out, **overrides)) + "\n## Measured points\n\n"
+                + figure_tables(args.out, **overrides))
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "claims.md").write_text(text)
+    print(text, end="")
+    return 0
 
 
 def missing_extra(experiment: Experiment) -> str | None:
