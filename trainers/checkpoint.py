@@ -4,8 +4,8 @@ A run directory holds ``checkpoint.pt`` (the latest), ``config.yaml``, ``metrics
 ``episodes.csv`` and TensorBoard event files under ``tb/``. A checkpoint is a dict::
 
     {"format": FORMAT, "version": VERSION, "train_config": {...}, "env_config": {...},
-     "agents": [...], "learners": {agent: learner.state_dict()}, "loop": {...}, "env": {...},
-     "torch_rng": ByteTensor, "sha256": hex digest of everything else}
+     "agents": [...], "policy_scope": {...}, "learners": {agent: learner.state_dict()}, "loop": {...},
+     "env": {...}, "torch_rng": ByteTensor, "sha256": hex digest of everything else}
 
 The loop entry holds counters, not the episode and update histories: those are the run
 directory's episodes.csv and metrics.csv, which a resume reads back (so checkpoints stay small).
@@ -14,17 +14,18 @@ must be finite and the loop counters must be consistent.
 
 numpy arrays are stored as tensors (tagged), because the safe unpickler only rebuilds tensors and
 plain Python containers. Any failure to read or fit a checkpoint is a :class:`CheckpointError` with a
-one-line message.
+one-line message. torch is imported where a checkpoint is written or read, so that the command line
+can name the run directory's files and errors on an install without torch.
 
 This module owns the checkpoint: its payload (:func:`checkpoint_payload`), writing and reading it,
 its verification, and the resume rules: which configuration a resumed run takes
-(:func:`configs_from_checkpoint`) and what may differ from it (:data:`RESUMABLE_CHANGES`,
-:func:`check_compatible`). torch is imported where a checkpoint is written or read, so that the command line
-can name the run directory's files and errors on an install without torch.
+(:func:`configs_from_checkpoint`), what may differ from it (:data:`RESUMABLE_CHANGES`,
+:func:`check_compatible`) and the logs it counts, read back (:func:`logged_rows`).
 """
 
 from __future__ import annotations
 
+import csv
 import errno
 import hashlib
 import io
@@ -348,13 +349,17 @@ def is_native_checkpoint(path: str | Path) -> bool:
 # ---------------------------------------------------------------------------------------------
 def checkpoint_payload(train_config: TrainConfig, env_config: EnvConfig, agents: tuple[str, ...], *,
                        policy_scope: dict[str, Any], learners: dict[str, dict[str, Any]], loop: dict[str, Any],
-                       env: Any, torch_rng: Any) -> dict[str, Any]:
+                       env: Any, torch_rng: Any, paused: list[Any] | None = None) -> dict[str, Any]:
     """A native checkpoint's payload (the module docstring lists its entries), for :func:`save_checkpoint`:
     ``learners`` the learners' state dicts, ``loop`` :meth:`RunState.to_payload`, ``env`` the stored
-    simulator state(s), ``torch_rng`` torch's global RNG state."""
-    return {"format": FORMAT, "version": VERSION, "train_config": as_dict(train_config),
-            "env_config": as_dict(env_config), "agents": list(agents), "policy_scope": policy_scope,
-            "learners": learners, "loop": loop, "env": env, "torch_rng": torch_rng}
+    simulator state (one per N with ``num_users_mix``), ``torch_rng`` torch's global RNG state,
+    ``paused`` (only with ``num_users_mix``) the waiting copies' stored observations and returns."""
+    payload = {"format": FORMAT, "version": VERSION, "train_config": as_dict(train_config),
+               "env_config": as_dict(env_config), "agents": list(agents), "policy_scope": policy_scope,
+               "learners": learners, "loop": loop, "env": env, "torch_rng": torch_rng}
+    if paused is not None:
+        payload["paused"] = paused
+    return payload
 
 
 def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_config: EnvConfig) -> None:
@@ -380,3 +385,62 @@ def configs_from_checkpoint(checkpoint: dict[str, Any]) -> tuple[TrainConfig, En
     except (ConfigError, TypeError) as err:
         raise CheckpointError(f"checkpoint {checkpoint['path']} holds a configuration this version cannot "
                               f"read: {err}") from None
+
+
+def episode_fields(agents: tuple[str, ...]) -> list[str]:
+    """The columns of episodes.csv (and the keys of a run's episode history)."""
+    return ["episode", "global_step", "mission_time_s", "success", *(f"return/{a}" for a in agents)]
+
+
+def _logged_number(text: str) -> float | int:
+    """A metrics.csv cell as the loop wrote it: the counters are ints, the rest floats (repr, exact)."""
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+def _episode_value(key: str, text: str) -> Any:
+    if key == "success":
+        if text not in ("True", "False"):
+            raise ValueError(f"success is {text!r}, not True or False")
+        return text == "True"
+    return int(text) if key in ("episode", "global_step") else float(text)
+
+
+def logged_rows(out_dir: Path, agents: tuple[str, ...], updates: int,
+                episodes: int) -> tuple[list[dict[str, float]], dict[str, list]]:
+    """The first ``updates`` rows of metrics.csv and ``episodes`` rows of episodes.csv, which a
+    checkpoint counts but does not hold, parsed back to the values the loop wrote. CheckpointError
+    naming the file (and line) if one holds fewer rows, another header or a value that does not parse."""
+    columns = episode_fields(agents)
+    history: dict[str, list] = {key: [] for key in columns}
+    update_rows: list[dict[str, float]] = []
+    for name, wanted in (("metrics.csv", updates), ("episodes.csv", episodes)):
+        path = out_dir / name
+        if wanted == 0:
+            continue
+        try:
+            with open(path, newline="") as fh:
+                reader = csv.DictReader(fh)
+                if name == "episodes.csv" and reader.fieldnames != columns:
+                    raise CheckpointError(f"{path}: header {reader.fieldnames} is not {columns}")
+                for index, row in enumerate(reader):
+                    if index == wanted:
+                        break
+                    line = index + 2
+                    if name == "metrics.csv":  # an empty cell is a key the row did not have (restval)
+                        update_rows.append({key: _logged_number(text) for key, text in row.items() if text != ""})
+                    else:
+                        for key in columns:
+                            history[key].append(_episode_value(key, row[key]))
+        except OSError as err:
+            raise CheckpointError(f"{path}: cannot read the run's {name} ({err.strerror}); the checkpoint counts "
+                                  f"{wanted} rows in it") from None
+        except (ValueError, TypeError) as err:
+            raise CheckpointError(f"{path}: line {line}: {err}") from None
+        have = len(update_rows) if name == "metrics.csv" else len(history["episode"])
+        if have < wanted:
+            raise CheckpointError(f"{path}: {have} rows, but the checkpoint counts {wanted}; the run directory's "
+                                  f"logs do not belong to this checkpoint")
+    return update_rows, history

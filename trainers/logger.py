@@ -15,70 +15,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import yaml
 
-from trainers.checkpoint import CheckpointError, RunState, WriteError, atomic_write_text, os_error_text
+from trainers.checkpoint import RunState, WriteError, atomic_write_text, episode_fields, os_error_text
 from trainers.config import TrainConfig
 from uav_marl.config import EnvConfig, as_dict
 
 RECENT_EPISODES = 100  # the window of finished episodes the progress bar reports
-
-
-def episode_fields(agents: tuple[str, ...]) -> list[str]:
-    """The columns of episodes.csv (and the keys of a run's episode history)."""
-    return ["episode", "global_step", "mission_time_s", "success", *(f"return/{a}" for a in agents)]
-
-
-def _logged_number(text: str) -> float | int:
-    """A metrics.csv cell as the loop wrote it: the counters are ints, the rest floats (repr, exact)."""
-    try:
-        return int(text)
-    except ValueError:
-        return float(text)
-
-
-def _episode_value(key: str, text: str) -> Any:
-    if key == "success":
-        if text not in ("True", "False"):
-            raise ValueError(f"success is {text!r}, not True or False")
-        return text == "True"
-    return int(text) if key in ("episode", "global_step") else float(text)
-
-
-def logged_rows(out_dir: Path, agents: tuple[str, ...], updates: int,
-                episodes: int) -> tuple[list[dict[str, float]], dict[str, list]]:
-    """The first ``updates`` rows of metrics.csv and ``episodes`` rows of episodes.csv, which a
-    checkpoint counts but does not hold, parsed back to the values the loop wrote. CheckpointError
-    naming the file (and line) if one holds fewer rows, another header or a value that does not parse."""
-    columns = episode_fields(agents)
-    history: dict[str, list] = {key: [] for key in columns}
-    update_rows: list[dict[str, float]] = []
-    for name, wanted in (("metrics.csv", updates), ("episodes.csv", episodes)):
-        path = out_dir / name
-        if wanted == 0:
-            continue
-        try:
-            with open(path, newline="") as fh:
-                reader = csv.DictReader(fh)
-                if name == "episodes.csv" and reader.fieldnames != columns:
-                    raise CheckpointError(f"{path}: header {reader.fieldnames} is not {columns}")
-                for index, row in enumerate(reader):
-                    if index == wanted:
-                        break
-                    line = index + 2
-                    if name == "metrics.csv":  # an empty cell is a key the row did not have (restval)
-                        update_rows.append({key: _logged_number(text) for key, text in row.items() if text != ""})
-                    else:
-                        for key in columns:
-                            history[key].append(_episode_value(key, row[key]))
-        except OSError as err:
-            raise CheckpointError(f"{path}: cannot read the run's {name} ({err.strerror}); the checkpoint counts "
-                                  f"{wanted} rows in it") from None
-        except (ValueError, TypeError) as err:
-            raise CheckpointError(f"{path}: line {line}: {err}") from None
-        have = len(update_rows) if name == "metrics.csv" else len(history["episode"])
-        if have < wanted:
-            raise CheckpointError(f"{path}: {have} rows, but the checkpoint counts {wanted}; the run directory's "
-                                  f"logs do not belong to this checkpoint")
-    return update_rows, history
 
 
 class RunLogger:

@@ -36,6 +36,7 @@ from trainers.checkpoint import (
     discard_previous_run,
     from_storable,
     load_checkpoint,
+    logged_rows,
     save_checkpoint,
     to_storable,
 )
@@ -45,7 +46,6 @@ from trainers.logger import (
     EpisodeRow,
     EpisodeTracker,
     RunLogger,
-    logged_rows,
     progress_bar,
     update_row,
     write_run_config,
@@ -320,10 +320,9 @@ class TrainingRun:
             learners=self.group.state_dicts(), loop=self.state.to_payload(self.wall_time_s()),
             env=(to_storable(self.sim.get_state()) if len(self.sims) == 1 else
                  [to_storable(sim.get_state()) for sim in self.sims]),
-            torch_rng=torch.get_rng_state())
-        if len(self.sims) > 1:
-            payload["paused"] = [None if entry is None else to_storable({"obs": entry[0], "ep_return": entry[1]})
-                                 for entry in self.paused]
+            torch_rng=torch.get_rng_state(),
+            paused=None if len(self.sims) == 1 else
+            [None if entry is None else to_storable({"obs": entry[0], "ep_return": entry[1]}) for entry in self.paused])
         save_checkpoint(payload, self.out / CHECKPOINT_NAME)
 
     def result(self) -> TrainResult:
