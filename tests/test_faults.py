@@ -752,6 +752,33 @@ def test_holding_a_directory_keeps_a_sigterm_handler_the_program_set(tmp_path, m
     assert installed == []
 
 
+
+def test_a_directory_is_held_once_and_a_refusing_check_leaves_it_as_it_was(tmp_path):
+    """No re-entry: a second hold in the same process is refused like another process's. The check runs
+    with the lock taken; when it refuses, no lock file, no new directory, the *.tmp files kept."""
+    from trainers.rundir import LOCK_NAME, DirectoryInUse, hold_directory
+
+    def refuse(directory):
+        assert (directory / LOCK_NAME).exists()  # held while it checks
+        raise ValueError("refused")
+
+    run = tmp_path / "run"
+    with hold_directory(run):
+        with pytest.raises(DirectoryInUse, match=f"PID {os.getpid()}"), hold_directory(run):
+            pass
+    with pytest.raises(ValueError, match="refused"), hold_directory(tmp_path / "new", check=refuse):
+        pass
+    assert not (tmp_path / "new").exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "draft.tmp").write_text("someone's draft")
+    with pytest.raises(ValueError, match="refused"), hold_directory(kept, check=refuse):
+        pass
+    assert [p.name for p in kept.iterdir()] == ["draft.tmp"]
+    with hold_directory(kept, check=lambda directory: None):
+        pass
+    assert [p.name for p in kept.iterdir()] == []  # an accepted hold cleans up as before
+
 # The sweep store survives damage -----------------------------------------------------------------
 @pytest.fixture
 def users_runs(tmp_path):
