@@ -10,8 +10,9 @@ The env receives Box actions clipped into the space, or tanh-squashed (every ent
 keeps the unclipped (pre-squash) sample, so the log-probability of the action it learns from is the
 one it drew.
 
-:class:`PPOLearner` implements :class:`trainers.learner.Learner`, the interface the rollout loop
-relies on, utility path included.
+:class:`PPOLearner` implements :class:`trainers.learner.UtilityLearner` (the interface the rollout
+loop relies on, with the utility path); :func:`make_ppo_learner` builds one agent's from the layout
+and the configs.
 """
 
 from __future__ import annotations
