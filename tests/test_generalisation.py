@@ -156,3 +156,17 @@ def test_the_num_users_mix_flag(tmp_path, capsys):
     assert "expected N,N,... or LOW-HIGH" in capsys.readouterr().err
     assert uav_main(["train", "--num-users-mix", "4-6", "--steps", "8", "--out", str(tmp_path / "r"), "--quiet"]) == 2
     assert "num_users_mix: [4, 5, 6] needs network 'deepsets'" in capsys.readouterr().err
+
+
+def test_the_committed_generalisation_rows_are_rows_of_the_packaged_spec():
+    """results/generalisation/ was measured with a subset of configs/experiments/generalisation.yaml
+    (measured.yaml): its rows must count for the full spec, so a later run adds only the missing ones."""
+    from pathlib import Path
+
+    from trainers.experiments.generalisation import config_hash, load_generalisation, read_rows
+
+    experiment = load_generalisation()
+    wanted = {config_hash(experiment, learner, seed, n) for learner in experiment.learners
+              for seed in range(experiment.spec.seeds) for n in experiment.spec.eval_num_users}
+    rows = read_rows(Path(__file__).resolve().parents[1] / "results" / "generalisation" / "runs.csv")
+    assert rows and {row["config_hash"] for row in rows} <= wanted

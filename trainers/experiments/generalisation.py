@@ -234,6 +234,7 @@ def summarise(experiment: Generalisation, runs: list[dict[str, str]]) -> list[di
         summary.append({"learner": name, "num_users": n, "seeds": ratio["n"], "ratio_mean": ratio["mean"],
                         "ratio_ci95": ratio["ci95"], "minus_planner_s": float(np.mean([float(r["minus_planner_s"])
                                                                                         for r in rows])),
+                        "minus_planner_episode_ci95": float(np.mean([float(r["minus_planner_ci95"]) for r in rows])),
                         "mission_time_s": float(np.mean([float(r["mission_time_s"]) for r in rows])),
                         "planner_s": float(np.mean([float(r["planner_s"]) for r in rows])),
                         "greedy_ratio": float(np.mean(greedy)),
@@ -252,7 +253,8 @@ def target_ratio(row: dict[str, Any]) -> float:
     return 1.10
 
 
-SUMMARY_COLUMNS = ("learner", "num_users", "seeds", "ratio_mean", "ratio_ci95", "minus_planner_s", "mission_time_s",
+SUMMARY_COLUMNS = ("learner", "num_users", "seeds", "ratio_mean", "ratio_ci95", "minus_planner_s",
+                   "minus_planner_episode_ci95", "mission_time_s",
                    "planner_s", "greedy_ratio", "min_success_rate", "trained_num_users")
 
 
@@ -271,7 +273,8 @@ def claims_markdown(experiment: Generalisation, rows: list[dict[str, Any]]) -> s
              f"Held-out placements: episodes seeded {HELD_OUT_SEED} + i, i < {experiment.spec.eval_episodes} "
              f"(randomize_users), deterministic policies; ratio = policy / planner mean time on the same "
              f"episodes, mean and Student-t 95% CI over the seeds measured (the spec asks for "
-             f"{experiment.spec.seeds}).", "",
+             f"{experiment.spec.seeds}); policy - planner: the mean over seeds of the paired per-episode "
+             f"difference, +- the mean half-width of its 95% CI over the episodes.", "",
              "| learner | trained N | N | seeds | ratio to planner | policy - planner (s) | greedy / planner "
              "| lowest success | target | verdict |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
@@ -281,7 +284,8 @@ def claims_markdown(experiment: Generalisation, rows: list[dict[str, Any]]) -> s
         low, high = row["ratio_mean"] - row["ratio_ci95"], row["ratio_mean"] + row["ratio_ci95"]
         ci = f" [{low:.3f}, {high:.3f}]" if row["seeds"] >= 2 else ""
         lines.append(f"| {row['learner']} | {row['trained_num_users']} | {row['num_users']} | {row['seeds']} | "
-                     f"{row['ratio_mean']:.3f}{ci} | {row['minus_planner_s']:+.2f} | {row['greedy_ratio']:.3f} | "
+                     f"{row['ratio_mean']:.3f}{ci} | {row['minus_planner_s']:+.2f} +- "
+                     f"{row['minus_planner_episode_ci95']:.2f} | {row['greedy_ratio']:.3f} | "
                      f"{row['min_success_rate']:.0%} | <= {target:.2f}, 100% | {'met' if met else 'NOT met'}{short} |")
     return "\n".join(lines) + "\n"
 
