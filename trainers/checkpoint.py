@@ -20,7 +20,7 @@ can name the run directory's files and errors on an install without torch.
 This module owns the checkpoint: its payload (:func:`checkpoint_payload`), writing and reading it,
 its verification, and the resume rules: which configuration a resumed run takes
 (:func:`configs_from_checkpoint`), what may differ from it (:data:`RESUMABLE_CHANGES`,
-:func:`check_compatible`) and the logs it counts, read back (:func:`logged_rows`).
+:func:`check_compatible`, :func:`resume_settings`) and the logs it counts, read back (:func:`logged_rows`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from trainers.config import TrainConfig
+from trainers.config import TrainConfig, apply_set_options
 from uav_marl.config import ConfigError, EnvConfig, as_dict, from_mapping
 
 FORMAT = "uav-marl-native"
@@ -49,9 +49,11 @@ VERSION = 2  # 2: a sha256 digest; histories in the run directory's CSVs, not in
 EVALUATION_NAME = "evaluation.json"  # what uav-marl evaluate writes into a run directory
 CHECKPOINT_NAME = "checkpoint.pt"
 _NDARRAY = "__ndarray__"
-#: TrainConfig fields a resumed run may change: the budget, how often it checkpoints, and
-#: learner_workers, which changes no number computed (trainers.parallel).
-RESUMABLE_CHANGES = ("episodes", "steps", "checkpoint_every", "learner_workers")
+#: TrainConfig fields a native resume may change with --set train.KEY=VALUE: how the run is carried
+#: out, not what it computes (learner_workers changes no number computed: trainers.parallel).
+RESUME_SET_FIELDS = ("checkpoint_every", "learner_workers")
+#: TrainConfig fields a resumed run may change: the budget (--episodes / --steps) and RESUME_SET_FIELDS.
+RESUMABLE_CHANGES = ("episodes", "steps", *RESUME_SET_FIELDS)
 
 
 class CheckpointError(RuntimeError):
@@ -375,6 +377,19 @@ def check_compatible(checkpoint: dict[str, Any], train_config: TrainConfig, env_
         raise CheckpointError(f"checkpoint {checkpoint['path']} was made with a different configuration "
                               f"({', '.join(diffs[:8])}{', ...' if len(diffs) > 8 else ''}); resume with the "
                               f"run's own config")
+
+
+def resume_settings(assignments: list[str]) -> dict[str, Any]:
+    """The TrainConfig values of a native resume's ``--set train.KEY=VALUE``: only RESUME_SET_FIELDS,
+    else a ConfigError naming the others."""
+    train_values: dict[str, Any] = {}
+    env_values: dict[str, Any] = {}
+    apply_set_options(assignments, train_values, env_values)
+    refused = [f"env.{k}" for k in env_values] + [f"train.{k}" for k in train_values if k not in RESUME_SET_FIELDS]
+    if refused:
+        raise ConfigError(f"--resume continues the run with its own configuration: --set {', '.join(refused)} cannot "
+                          f"change (only {', '.join('train.' + k for k in RESUME_SET_FIELDS)} may)")
+    return train_values
 
 
 def configs_from_checkpoint(checkpoint: dict[str, Any]) -> tuple[TrainConfig, EnvConfig]:

@@ -24,6 +24,7 @@ from trainers.checkpoint import (
     WriteError,
     configs_from_checkpoint,
     load_checkpoint,
+    resume_settings,
 )
 from trainers.config import (
     RLLIB_BASE_VALUES,
@@ -47,9 +48,6 @@ from uav_marl.vector import LAYOUTS
 BACKENDS = ("native", "rllib")
 RLLIB_FLAGS = (("num_env_runners", "--num-env-runners"), ("envs_per_env_runner", "--envs-per-env-runner"),
                ("address", "--address"), ("no_ship_package", "--no-ship-package"), ("tune", "--tune"))
-#: TrainConfig fields a native resume may change with --set train.KEY=VALUE: how the run is carried
-#: out, not what it computes (trainers.loop.RESUMABLE_CHANGES holds them too).
-RESUME_SET_FIELDS = ("checkpoint_every", "learner_workers")
 # What a resumed run takes from its checkpoint, so these flags cannot change it.
 CONFIG_FLAGS = (("agents", "--agents"), ("power", "--power"), ("layout", "--layout"), ("config", "--config"),
                 ("env_config", "--env-config"), ("seed", "--seed"), ("num_envs", "--num-envs"),
@@ -162,7 +160,7 @@ def _holds_run(out: Path, backend: str) -> bool:
 
 def resume_dir(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Path:
     """The run directory of ``--resume`` (--out): it needs --out, and only --episodes / --steps (and,
-    natively, RESUME_SET_FIELDS) may change (:func:`check_resumable` checks, with it held, that it
+    natively, checkpoint.RESUME_SET_FIELDS) may change (:func:`check_resumable` checks, with it held, that it
     holds a checkpoint)."""
     if not args.out:
         parser.error("--resume needs --out RUN_DIR (the run to continue)")
@@ -197,19 +195,6 @@ def resumed_run(args: argparse.Namespace, out: Path) -> tuple[TrainConfig, EnvCo
               f"({int(checkpoint['loop']['episodes'])} episodes)", file=sys.stderr)
         train_config = train_config.replace(**resume_settings(args.set))
     return _with_budget(args, train_config), env_config, checkpoint
-
-
-def resume_settings(assignments: list[str]) -> dict[str, Any]:
-    """The TrainConfig values of a native resume's ``--set train.KEY=VALUE``: only RESUME_SET_FIELDS,
-    else a ConfigError naming the others."""
-    train_values: dict[str, Any] = {}
-    env_values: dict[str, Any] = {}
-    apply_set_options(assignments, train_values, env_values)
-    refused = [f"env.{k}" for k in env_values] + [f"train.{k}" for k in train_values if k not in RESUME_SET_FIELDS]
-    if refused:
-        raise ConfigError(f"--resume continues the run with its own configuration: --set {', '.join(refused)} cannot "
-                          f"change (only {', '.join('train.' + k for k in RESUME_SET_FIELDS)} may)")
-    return train_values
 
 
 def check_new_run_dir(args: argparse.Namespace, parser: argparse.ArgumentParser, out: Path) -> None:
