@@ -22,7 +22,7 @@ from trainers.distributions import CategoricalDist, DiagGaussianDist, RaggedCate
 #: (low, high) the log-std head's output is clamped to with ``state_dependent_std`` (the free log-std
 #: parameter's range is trainers.config.LOG_STD_BOUNDS).
 HEAD_LOG_STD_BOUNDS = (-5.0, 2.0)
-PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel head (see Actor.pair_features)
+PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel heads (see pair_features)
 
 
 def layer_init(layer: nn.Linear, gain: float = math.sqrt(2.0)) -> nn.Linear:
@@ -58,6 +58,20 @@ def initial_log_std(config: TrainConfig, dim: int, model_scale_dims: int = 0) ->
     if config.model_scale_log_std_init is not None:
         log_std[:model_scale_dims] = float(config.model_scale_log_std_init)
     return log_std
+
+
+def pair_features(remaining: torch.Tensor, cnr: torch.Tensor) -> torch.Tensor:
+    """(..., N, M + 1, PAIR_FEATURES) own numbers of every (user, channel) pair, column 0 being "not
+    scheduled": the CNR entry, the CNR relative to the user's mean, the channel's data-weighted mean
+    CNR over the users, the user's remaining data and a "not scheduled" flag. No parameter."""
+    m = cnr.shape[-1]
+    relative = cnr - cnr.mean(-1, keepdim=True)
+    channel_load = (remaining.unsqueeze(-1) * cnr).mean(-2, keepdim=True).expand_as(cnr)
+    zeros = torch.zeros_like(cnr[..., :1])
+    return torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
+                        torch.cat([zeros, channel_load], -1),
+                        remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
+                        torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
 
 
 class Actor(nn.Module):
@@ -141,18 +155,10 @@ class Actor(nn.Module):
         return DiagGaussianDist(out, log_std, squash=self.squash)
 
     def pair_features(self, obs: torch.Tensor) -> torch.Tensor:
-        """(..., N, M + 1, PAIR_FEATURES) own numbers of every (user, channel) pair of the per_user head:
-        they depend on the observation alone, not on any parameter."""
+        """(..., N, M + 1, PAIR_FEATURES) :func:`pair_features` of the observation's remaining data and
+        CNR block: they depend on the observation alone, not on any parameter."""
         n, m = self.user_channels
-        remaining = obs[..., :n]
-        cnr = obs[..., n:n + n * m].reshape(*obs.shape[:-1], n, m)
-        relative = cnr - cnr.mean(-1, keepdim=True)
-        channel_load = (remaining.unsqueeze(-1) * cnr).mean(-2, keepdim=True).expand_as(cnr)
-        zeros = torch.zeros_like(cnr[..., :1])
-        return torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
-                            torch.cat([zeros, channel_load], -1),
-                            remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
-                            torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
+        return pair_features(obs[..., :n], obs[..., n:n + n * m].reshape(*obs.shape[:-1], n, m))
 
     def _pair_logits(self, pairs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """(..., N, M + 1) logits from the shared scorer of every (user, channel) pair.

@@ -37,7 +37,7 @@ from torch.nn import functional as F
 
 from trainers.config import LOG_STD_BOUNDS, TrainConfig
 from trainers.distributions import CategoricalDist, DiagGaussianDist
-from trainers.networks import PAIR_FEATURES, initial_log_std, layer_init, mlp
+from trainers.networks import PAIR_FEATURES, initial_log_std, layer_init, mlp, pair_features
 from uav_marl.actions import CHANNEL_AGENT, POWER_AGENT
 from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.layout import PowerSource, layout_named
@@ -103,20 +103,6 @@ class ObservationLayout:
         glob = torch.cat([uav, obs[..., k:k + self.time]], -1)
         tokens = torch.cat([*parts, glob.unsqueeze(-2).expand(*lead, n, glob.shape[-1])], -1)
         return tokens, glob, remaining, cnr
-
-
-def pair_features(remaining: torch.Tensor, cnr: torch.Tensor) -> torch.Tensor:
-    """(..., N, M + 1, PAIR_FEATURES) own numbers of every (user, channel) pair, column 0 being "not
-    scheduled": the CNR entry, the CNR relative to the user's mean, the channel's data-weighted mean
-    CNR over the users, the user's remaining data and a "not scheduled" flag. No parameter."""
-    m = cnr.shape[-1]
-    relative = cnr - cnr.mean(-1, keepdim=True)
-    channel_load = (remaining.unsqueeze(-1) * cnr).mean(-2, keepdim=True).expand_as(cnr)
-    zeros = torch.zeros_like(cnr[..., :1])
-    return torch.stack([torch.cat([zeros, cnr], -1), torch.cat([zeros, relative], -1),
-                        torch.cat([zeros, channel_load], -1),
-                        remaining.unsqueeze(-1).expand(*remaining.shape, m + 1),
-                        torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
 
 
 class SetEncoder(nn.Module):
