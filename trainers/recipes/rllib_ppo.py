@@ -49,7 +49,7 @@ def train(env_config: EnvConfig, steps: int, seed: int = 0, num_env_runners: int
         ray.shutdown()
     final = summary["final"]
     policy, _, _ = policy_from_checkpoint(summary["checkpoint"], deterministic=True, seed=seed)
-    steps_this_call = int(final["env_steps_per_s"] * final["wall_s"])
+    steps_this_call = round(final["env_steps_per_s"] * final["wall_s"])  # the rate is (steps - start) / wall
     settings = {"num_env_runners": num_env_runners, "envs_per_env_runner": summary["envs_per_env_runner"],
                 "total_env_steps": final["env_steps"], "out": str(folder),
                 "train_mission_time_s": final.get("mission_time_s"), "train_success": final.get("success_rate")}
