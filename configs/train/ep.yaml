@@ -7,7 +7,7 @@ episodes: 30000  # budget in finished episodes (the paper trains 5000); training
 steps: null  # budget in env steps (slots summed over copies), rounded up to whole updates; used when episodes is null; allowed [1, inf)
 num_envs: 64  # B, copies of the system stepped together; allowed [1, 4096]
 rollout_steps: 32  # slots per copy collected between two updates; allowed [1, 100000]
-curriculum_data_fraction: 0.5  # U of the training episodes at the start, as a fraction of the env's data_bits; it grows linearly to data_bits over the first curriculum_budget_fraction of the budget, so that the first, random missions finish and the time reward has a gradient (1 = off, the earlier behaviour; docs/training.md); allowed (0, 1]
+curriculum_data_fraction: 0.5  # U of the training episodes at the start, as a fraction of the env's data_bits; it grows linearly to data_bits over the first curriculum_budget_fraction of the budget, so that the first, random missions finish and the time reward has a gradient (1: no curriculum; docs/training.md); allowed (0, 1]
 curriculum_budget_fraction: 0.2  # share of the budget (episodes or steps) after which the curriculum's U is the env's data_bits (relative to the budget, as anneal_lr: a budget extended on resume stretches it); allowed (0, 1]
 gamma: 0.99  # discount factor per slot; allowed [0, 1]
 gae_lambda: 0.95  # GAE lambda (0 = one-step TD, 1 = Monte Carlo); allowed [0, 1]
@@ -35,7 +35,7 @@ model_scale_log_std_init: -2.3  # initial log standard deviation of the continuo
 channel_head: per_user  # channel agent's head: 'mlp' (a linear layer per user and channel) or 'per_user' (one scorer shared by every user-channel pair; factorised channels only); allowed one of 'mlp', 'per_user'
 network: mlp  # every agent's actor and critic: 'mlp' (MLPs over the whole observation, sized for the env's N and M) or 'deepsets' (per-user, permutation-equivariant networks whose parameters do not depend on N, trainers/per_user.py: the policy acts at any N); allowed one of 'mlp', 'deepsets'
 num_users_mix: []  # N of the training episodes, one rollout (and update) per N in turn, each N with its own num_envs copies whose episodes go on at its next turn; empty: the env's num_users alone; needs network 'deepsets'; allowed [1, 64]
-initial_power: max  # where the power dimensions' mean starts: 'max' (the head's bias at the top of the range, P_max: the equal-power point, which the planner finds optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2; the earlier behaviour); allowed one of 'mid', 'max'
+initial_power: max  # where the power dimensions' mean starts: 'max' (the head's bias at the top of the range, P_max: the equal-power point, which the planner finds optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2); allowed one of 'mid', 'max'
 squash_actions: false  # Box actions are tanh(u), u Gaussian (log-probs with the tanh Jacobian), instead of a Gaussian clipped into the space: reaches the bounds smoothly; allowed any value
 squash_model_scales: false  # the continuous agent's N model-scale entries (eta) alone are tanh(u), u Gaussian (log-probs with the tanh Jacobian); its powers and move stay clipped Gaussians: eta near 1 without the clip's pull to the bound; allowed any value
 state_dependent_std: false  # Gaussian log-std from a head on the actor features instead of a free parameter per dimension; allowed any value
