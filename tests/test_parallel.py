@@ -240,6 +240,24 @@ def test_a_group_is_unusable_after_a_failed_call(monkeypatch):
     assert not multiprocessing.active_children()
 
 
+def test_a_ctrl_c_while_sending_leaves_the_group_unusable_and_close_ends_the_workers(monkeypatch):
+    """A message interrupted on its way may be half written: no later call (the final sync included)
+    may wait for the worker's answer to it."""
+    learners = build_learners(tiny(), EASY)
+    group = LearnerGroup(learners, workers=1)
+    obs = {agent: np.zeros((4, learner.obs_dim), np.float32) for agent, learner in learners.items()}
+    try:
+        monkeypatch.setattr("trainers.parallel.pickle.dumps", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+        with pytest.raises(KeyboardInterrupt):
+            group.act(obs)
+        monkeypatch.undo()
+        with pytest.raises(RuntimeError, match="unusable after a failure"):
+            group.act(obs)
+    finally:
+        group.close()
+    assert not multiprocessing.active_children()
+
+
 def test_a_failure_in_the_main_processs_own_learner_stops_the_workers(monkeypatch):
     original = PPOLearner.update
 

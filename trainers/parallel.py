@@ -199,8 +199,10 @@ class LearnerGroup:
         """``request(*args[agent])`` of every agent: the workers' sent first, then the main process's
         own done, then the workers' answers read (nothing for an unanswered request)."""
         function, answered = REQUESTS[request]
-        self._send({agent: (request, *args[agent]) for agent in self.remote})
         try:
+            # Inside the try: a Ctrl-C during a send can leave a message half written, and a worker
+            # waiting for its rest would never answer the final sync.
+            self._send({agent: (request, *args[agent]) for agent in self.remote})
             local = {agent: function(learner, *args[agent])
                      for agent, learner in self.learners.items() if agent not in self.remote}
             remote = self._answers() if answered else dict.fromkeys(self.remote)
