@@ -77,15 +77,23 @@ def test_removing_the_lock_file_never_lets_two_processes_hold_a_directory(tmp_pa
 
 def test_ctrl_c_is_one_line_naming_the_checkpoint_kept_and_the_resume_command(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", "train", *TINY, "--set", "train.checkpoint_every=1",
-                             "--steps", "10000000", "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    # -X faulthandler: a process that does not end after the SIGINT is sent SIGABRT, which prints
+    # where each of its threads waits, so that the failure says where it hung.
+    proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "trainers.cli", "train", *TINY, "--set",
+                             "train.checkpoint_every=1", "--steps", "10000000", "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and not (out / "checkpoint.pt").exists():
             time.sleep(0.05)
+        had_checkpoint = (out / "checkpoint.pt").exists()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        try:
+            _, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            _, err = proc.communicate(timeout=30)
+            pytest.fail(f"train did not end within 60 s of SIGINT (checkpoint before it: {had_checkpoint}):\n{err}")
     finally:
         if proc.poll() is None:
             proc.kill()
