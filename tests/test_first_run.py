@@ -75,13 +75,20 @@ def test_removing_the_lock_file_never_lets_two_processes_hold_a_directory(tmp_pa
         os.close(others[0])
 
 
+def _interruptible() -> None:
+    """SIGINT as a terminal gives it: a shell runs a background job (a CI script started with ``&``)
+    with SIGINT ignored, the child inherits that, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_is_one_line_naming_the_checkpoint_kept_and_the_resume_command(tmp_path):
     out = tmp_path / "run"
     # -X faulthandler: a process that does not end after the SIGINT is sent SIGABRT, which prints
     # where each of its threads waits, so that the failure says where it hung.
     proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "trainers.cli", "train", *TINY, "--set",
                              "train.checkpoint_every=1", "--steps", "10000000", "--out", str(out)], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_interruptible)
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and not (out / "checkpoint.pt").exists():
