@@ -220,3 +220,108 @@ def test_a_force_run_stopped_before_its_first_checkpoint_leaves_nothing_to_mista
     with pytest.raises(SystemExit):
         uav_main(["train", "--resume", "--out", str(run)])
     assert f"--resume: no checkpoint.pt in {run}" in capsys.readouterr().err
+
+
+def _stderr_until(argv: list[str], wanted: str, env: dict[str, str], timeout_s: float) -> list[str]:
+    """The stderr lines of ``python -m trainers.cli ARGV`` up to the first that is ``wanted`` (then the
+    process is killed) or to its end."""
+    proc = subprocess.Popen([sys.executable, "-m", "trainers.cli", *argv], cwd=ROOT, env=env, text=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and wanted not in lines:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            lines.append(line.rstrip("\n"))
+    finally:
+        proc.kill()
+        proc.wait()
+    return lines
+
+
+@pytest.mark.parametrize("command", ["baseline", "evaluate", "experiment", "train"])
+def test_every_command_says_when_it_compiles_the_kernels(command, trained_run, tmp_path):
+    """The first command after an install compiles the kernels (an empty numba cache here): each says
+    so in its stderr as the compiling starts (once: tests/test_first_run.py's mechanism test)."""
+    from uav_marl.jit import COMPILING_NOTICE
+
+    argv = {"baseline": ["baseline", "greedy", "--episodes", "2"],
+            "evaluate": ["evaluate", str(trained_run), "--episodes", "2", "--output", str(tmp_path / "e.json")],
+            "experiment": ["experiment", "users", "--quick", "--no-progress", "--out", str(tmp_path / "sweep")],
+            "train": ["train", *TINY[:-1], "--steps", "32", "--out", str(tmp_path / "run")]}[command]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    lines = _stderr_until(argv, COMPILING_NOTICE, env, timeout_s=60)
+    assert lines.count(COMPILING_NOTICE) == 1, lines
+    if command == "train":  # after what train says first
+        assert lines.index(COMPILING_NOTICE) == 2 and lines[1] == "loading torch, the learners and the simulator ..."
+
+
+KERNELS_MODULE = '''
+import numba
+from uav_marl.jit import compiled, compiled_inline, say_when_compiling
+
+@compiled_inline
+def inner(x):
+    return x + 1
+
+@compiled
+def outer(x):
+    return inner(x) * 2
+
+@numba.njit
+def foreign(x):
+    return x - 1
+
+def child(said):
+    say_when_compiling(said)
+    outer(1)
+'''
+FIRST_PROCESS = '''
+import multiprocessing, sys
+import kernels_for_notice as k
+from uav_marl import jit
+
+if __name__ == "__main__":
+    jit.say_when_compiling()
+    jit.say_when_compiling()
+    k.foreign(1)
+    print("foreign compiled", file=sys.stderr, flush=True)
+    spawn = multiprocessing.get_context("spawn")
+    children = [spawn.Process(target=k.child, args=(jit.compiling_notice_flag(),)) for _ in range(2)]
+    for child in children:
+        child.start()
+    for child in children:
+        child.join()
+    print("children done", file=sys.stderr, flush=True)
+    k.outer(2.0)
+'''
+SECOND_PROCESS = '''
+import sys
+import kernels_for_notice as k
+from uav_marl import jit
+
+jit.say_when_compiling()
+k.outer(1)
+k.outer(2.0)
+print("loaded from the cache", file=sys.stderr, flush=True)
+k.outer(1j)
+'''
+
+
+def test_the_compiling_notice_is_one_line_when_a_package_kernel_compiles(tmp_path):
+    """The notice is said once per process (nested kernels, new signatures and a second
+    say_when_compiling change nothing), once for processes that share its flag (a sweep's spawned
+    workers, compiling side by side), never for numba functions outside the package nor for kernels
+    loaded from the cache."""
+    from uav_marl.jit import COMPILING_NOTICE
+
+    (tmp_path / "kernels_for_notice.py").write_text(KERNELS_MODULE)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    runs = [subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                           timeout=60) for script in (FIRST_PROCESS, SECOND_PROCESS)]
+    assert [run.returncode for run in runs] == [0, 0], [run.stderr for run in runs]
+    assert runs[0].stderr.splitlines() == ["foreign compiled", COMPILING_NOTICE, "children done"]
+    assert runs[1].stderr.splitlines() == ["loaded from the cache", COMPILING_NOTICE]

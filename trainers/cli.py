@@ -40,6 +40,7 @@ from trainers.rundir import LOCK_NAME, DirectoryInUse, directory_problem, hold_d
 from uav_marl import __version__
 from uav_marl.cli import CommandError, CommandParser, baseline_main
 from uav_marl.config import ConfigError, EnvConfig, from_mapping, load_yaml
+from uav_marl.jit import say_when_compiling
 from uav_marl.vector import LAYOUTS
 
 # ---------------------------------------------------------------------------------------------
@@ -290,8 +291,7 @@ def announce_start(out: Path, backend: str, quiet: bool) -> None:
     watch = f"  (watch it: tensorboard --logdir {out / 'tb'})" if native_tb else ""
     print(f"run directory: {out}{watch}", file=sys.stderr)
     if backend == "native" and not quiet:
-        print("loading torch, the learners and the simulator's compiled kernels (the first run after an install "
-              "compiles the kernels: up to a minute) ...", file=sys.stderr)
+        print("loading torch, the learners and the simulator ...", file=sys.stderr)
 
 
 def interrupted_message(out: Path) -> str:
@@ -351,7 +351,10 @@ def _with_torch(command: str, handler: Callable[[Sequence[str]], int], argv: Seq
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The ``uav-marl`` console script."""
+    """The ``uav-marl`` console script (``argv`` None: from ``sys.argv``). As such, it says when it
+    compiles the simulator's kernels (:func:`uav_marl.jit.say_when_compiling`); a call with ``argv``
+    from Python leaves numba's events, and the caller's stderr, alone."""
+    console = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("-h", "--help"):
         print(usage())
@@ -365,6 +368,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(unknown + (f" (did you mean {close[0]}?)" if close else "") + "\n\n" + usage(), file=sys.stderr)
         return 2
     command, rest = argv[0], argv[1:]
+    if console:
+        say_when_compiling()
     try:
         if command == "baseline":
             return baseline_main(rest)

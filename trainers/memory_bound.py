@@ -16,7 +16,8 @@ import os
 
 from trainers.config import TrainConfig
 from uav_marl.config import ConfigError, EnvConfig
-from uav_marl.vector import UAVSemComVector
+from uav_marl.layout import layout_named
+from uav_marl.spaces import build_spaces
 
 MEMORY_FRACTION = 0.5
 FLOAT32_BYTES = 4
@@ -28,9 +29,11 @@ def rollout_bytes(train_config: TrainConfig, env_config: EnvConfig) -> int:
     """Bytes of the rollout buffers of all learners (see the module docstring); with ``num_users_mix``,
     those of its largest N (one rollout per N in turn)."""
     num_users = max((*train_config.num_users_mix, env_config.num_users))
-    probe = UAVSemComVector(1, train_config.layout, env_config.replace(num_users=num_users))
-    per_slot = sum(math.prod(probe.observation_space(agent).shape) + math.prod(probe.action_space(agent).shape)
-                   + SCALARS_PER_SLOT for agent in probe.agents)
+    layout = layout_named(train_config.layout)
+    # The spaces alone (no simulator: it would compile the kernels before train says where the run goes).
+    obs_spaces, act_spaces, _ = build_spaces(env_config.replace(num_users=num_users), layout)
+    per_slot = sum(math.prod(obs_spaces[agent].shape) + math.prod(act_spaces[agent].shape) + SCALARS_PER_SLOT
+                   for agent in layout.agents)
     return train_config.num_envs * train_config.rollout_steps * per_slot * FLOAT32_BYTES * COPIES_HELD
 
 

@@ -18,11 +18,14 @@ from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import HISTORIES, append_run, fmt_x, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
 from trainers.rundir import die_with_parent, hold_directory
+from uav_marl.jit import compiling_notice_flag, say_when_compiling
 
 
-def _init_worker(parent_pid: int) -> None:
+def _init_worker(parent_pid: int, compiling_said: Any) -> None:
     # A worker that outlived a killed sweep would finish its job holding the job's lock, then wait forever.
     die_with_parent(parent_pid)
+    if compiling_said is not None:  # the sweep's one line for the kernels its workers compile
+        say_when_compiling(compiling_said)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
 
@@ -145,7 +148,7 @@ def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any
     context = multiprocessing.get_context("spawn")
     # The workers are started by this thread (submit), whose end they die with (see die_with_parent).
     executor = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
-                                   initargs=(os.getpid(),))
+                                   initargs=(os.getpid(), compiling_notice_flag()))
     futures: dict[Future, Job] = {}
     try:
         for job in pending:
