@@ -318,3 +318,39 @@ def test_a_killed_training_process_leaves_no_worker_and_no_lock_behind(tmp_path)
     while worker.exists() and "Z" not in (worker / "stat").read_text().split()[2] and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not worker.exists() or (worker / "stat").read_text().split()[2] == "Z", "the worker outlived its trainer"
+
+
+RESET_PIPE_SCRIPT = '''
+import multiprocessing
+import pickle
+
+from trainers.parallel import _serve
+
+
+class Learner:
+    def state_dict(self):
+        return {"weight": 1.0}
+
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("fork")
+    main_end, worker_end = context.Pipe()
+    worker = context.Process(target=_serve, args=(worker_end, {"agent": Learner()}, [main_end]))
+    worker.start()
+    worker_end.close()
+    main_end.send_bytes(pickle.dumps([("state_dict", "agent", ())]))
+    assert main_end.poll(30)  # the worker's answer has come
+    main_end.close()  # unread, as a killed main process leaves it: the worker's next read is a reset connection
+    worker.join(30)
+    print(worker.exitcode)
+'''
+
+
+def test_a_worker_whose_main_process_is_gone_with_an_answer_unread_ends_quietly(tmp_path):
+    """A main process killed before it read a worker's answer resets the pipe (ECONNRESET on the
+    worker's next read, not EOF): the worker ends with status 0 and prints no traceback."""
+    (tmp_path / "reset_pipe.py").write_text(RESET_PIPE_SCRIPT)
+    done = subprocess.run([sys.executable, str(tmp_path / "reset_pipe.py")], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).resolve().parents[1],
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert (done.returncode, done.stdout, done.stderr) == (0, "0\n", "")
