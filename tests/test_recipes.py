@@ -98,11 +98,39 @@ def test_rllib_recipe_trains_two_updates(tmp_path, monkeypatch):
     from trainers.recipes import rllib_ppo
 
     result = rllib_ppo.train(CONFIG, steps=128, seed=0, out=str(tmp_path / "run"), num_envs=4, rollout_steps=16)
-    assert result.settings["total_env_steps"] == 128 and result.env_steps == 128
+    assert result.settings["total_env_steps"] == 128 and result.settings["module"] == "native"
+    check_trained(result, 128, seed=0)  # the policy comes back from RLlib's checkpoint
     observations, sim = probe_observations()
-    actions = result.policy(observations, sim)
-    assert ((actions[CHANNEL_AGENT] >= 0) & (actions[CHANNEL_AGENT] <= CONFIG.num_channels)).all()
-    assert np.isfinite(actions[CONTINUOUS_AGENT]).all()
+    powers = result.policy(observations, sim)[CONTINUOUS_AGENT][:, CONFIG.num_users:2 * CONFIG.num_users]
+    assert powers.mean() > 0.5  # the native power head starts at P_max (RLlib's default module: mid-range, 0)
+
+
+@needs("ray")
+def test_native_rllib_module_is_the_native_policy_under_rllibs_distributions():
+    """The RLModule's outputs, read by RLlib's own distributions, give the native actor's mode and
+    log-probabilities, and its values are the native critic's."""
+    import torch
+    from ray.rllib.core.columns import Columns
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    from trainers.rllib.native_module import native_module_class, native_module_config
+
+    train = recipe_train_config(0, 1000, utility_advantage=False)
+    observations, sim = probe_observations()
+    for agent in sim.agents:
+        spec = RLModuleSpec(module_class=native_module_class(), observation_space=sim.observation_space(agent),
+                            action_space=sim.action_space(agent),
+                            model_config=native_module_config(agent, train, CONFIG))
+        module = spec.build()
+        obs = torch.as_tensor(observations[agent])
+        with torch.no_grad():
+            inputs = module.forward_inference({Columns.OBS: obs})[Columns.ACTION_DIST_INPUTS]
+            dist = module.get_inference_action_dist_cls().from_logits(inputs)
+            native = module.actor(obs)
+            assert torch.equal(dist.to_deterministic().sample(), native.mode().to(dist.sample().dtype))
+            action = dist.sample()
+            assert torch.allclose(dist.logp(action), native.log_prob(action), atol=1e-5)
+            assert torch.allclose(module.compute_values({Columns.OBS: obs}), module.critic(obs))
 
 
 @needs("ray")

@@ -86,6 +86,17 @@ def test_unsupported_options_are_config_errors(override, capsys, tmp_path):
     assert "not available in the rllib backend" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("override", ["train.model_scale_log_std_init=-2", "train.channel_head=per_user",
+                                      "train.initial_power=max"])
+def test_the_native_module_honours_the_native_network_options(override):
+    train, _ = rllib_configs("--set", override)
+    algorithm.check_supported(train, "native")
+    with pytest.raises(ConfigError, match="utility_advantage"):
+        algorithm.check_supported(train.replace(utility_advantage=True), "native")
+    with pytest.raises(ConfigError, match="module"):
+        algorithm.check_supported(train, "default")
+
+
 def test_the_data_curriculum_reaches_every_env_copy():
     """curriculum_data_fraction < 1 is accepted; each copy follows it over its share of the budget."""
     train, _ = rllib_configs("--set", "train.curriculum_data_fraction=0.5")

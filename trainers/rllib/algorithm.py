@@ -7,6 +7,7 @@ from typing import Any
 from trainers.config import TrainConfig
 from trainers.rllib.env_wrapper import ENV_ID, agent_to_module, env_context, register
 from trainers.rllib.metrics import metrics_callback_class
+from trainers.rllib.native_module import native_module_class, native_module_config
 from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.vector import LAYOUTS
 
@@ -16,8 +17,17 @@ def envs_per_runner(train: TrainConfig, num_env_runners: int) -> int:
     return max(1, train.num_envs // max(1, int(num_env_runners)))
 
 
-def check_supported(train: TrainConfig) -> None:
-    """ConfigError for TrainConfig options RLlib's PPO cannot honour."""
+#: The RLModules an RLlib run can train: 'rllib' (RLlib's default PPO module from a
+#: ``DefaultModelConfig``) or 'native' (the native trainer's networks, :mod:`trainers.rllib.native_module`).
+MODULES = ("rllib", "native")
+#: The network options that only the native module honours.
+NATIVE_NETWORK_OPTIONS = ("channel_head", "initial_power", "model_scale_log_std_init")
+
+
+def check_supported(train: TrainConfig, module: str = "rllib") -> None:
+    """ConfigError for TrainConfig options RLlib's PPO cannot honour with ``module``'s networks."""
+    if module not in MODULES:
+        raise ConfigError(f"module: {module!r} is not allowed; expected one of {', '.join(map(repr, MODULES))}")
     unsupported = {"clip_vloss": train.clip_vloss, "target_kl": train.target_kl is not None,
                    "norm_adv": not train.norm_adv, "utility_advantage": train.utility_advantage,
                    "potential_shaping": train.potential_shaping > 0.0, "normalize_obs": train.normalize_obs,
@@ -26,6 +36,9 @@ def check_supported(train: TrainConfig) -> None:
                    "channel_head": train.channel_head != "mlp",
                    "initial_power": train.initial_power != "mid",
                    "network": train.network != "mlp", "num_users_mix": bool(train.num_users_mix)}
+    if module == "native":
+        for name in NATIVE_NETWORK_OPTIONS:
+            unsupported.pop(name)
     if any(unsupported.values()):
         names = ", ".join(k for k, bad in unsupported.items() if bad)
         raise ConfigError(f"{names}: not available in the rllib backend (RLlib clips the value loss itself, "
@@ -48,7 +61,7 @@ def copy_curriculum(train: TrainConfig, total_env_steps: int | None, copies: int
 
 def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runners: int = 0,
                       envs_per_env_runner: int | None = None, rollout_fragment_length: int | str = "auto",
-                      total_env_steps: int | None = None) -> Any:
+                      total_env_steps: int | None = None, module: str = "rllib") -> Any:
     """A ``PPOConfig`` (new API stack) training one RLModule per agent of ``train.layout``.
 
     Mapping: batch (num_envs * rollout_steps) -> ``train_batch_size_per_learner``; minibatch,
@@ -60,14 +73,16 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
     num_envs -> env copies, split over the env runners (``envs_per_env_runner`` overrides it), so an
     update holds num_envs * rollout_steps env steps as in the native loop. ``clip_vloss: true``,
     a ``target_kl``, ``norm_adv: false``, ``utility_advantage: true`` and ``potential_shaping > 0``
-    have no RLlib counterpart and raise ConfigError.
+    have no RLlib counterpart and raise ConfigError. ``module`` 'native' trains the native trainer's
+    actor and critic (:mod:`trainers.rllib.native_module`, honouring channel_head, initial_power and
+    model_scale_log_std_init) instead of RLlib's default module.
     """
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
-    check_supported(train)
+    check_supported(train, module)
     register()
     if envs_per_env_runner is None:
         envs_per_env_runner = envs_per_runner(train, num_env_runners)
@@ -78,6 +93,10 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
         lr = [[0, train.learning_rate], [int(total_env_steps), 0.0]]
     model = DefaultModelConfig(fcnet_hiddens=list(train.hidden_sizes), fcnet_activation=train.activation,
                                vf_share_layers=False)
+    module_specs = {a: RLModuleSpec() for a in agents}
+    if module == "native":
+        module_specs = {a: RLModuleSpec(module_class=native_module_class(),
+                                        model_config=native_module_config(a, train, env_config)) for a in agents}
     config = (
         PPOConfig()
         .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
@@ -89,8 +108,7 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
                      rollout_fragment_length=rollout_fragment_length, num_cpus_per_env_runner=1)
         .learners(num_learners=0)
         .multi_agent(policies=set(agents), policy_mapping_fn=agent_to_module, policies_to_train=agents)
-        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={a: RLModuleSpec() for a in agents}),
-                   model_config=model)
+        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=module_specs), model_config=model)
         .training(
             train_batch_size_per_learner=train.batch_size, minibatch_size=train.minibatch_size,
             num_epochs=train.update_epochs, lr=lr, gamma=train.gamma, lambda_=train.gae_lambda,

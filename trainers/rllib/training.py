@@ -35,10 +35,11 @@ def _format_line(m: dict, rate: float) -> str:
 
 def train(train_config: TrainConfig, env_config: EnvConfig, out: str | Path, *, num_env_runners: int = 0,
           envs_per_env_runner: int | None = None, restore: str | None = None, verbose: bool = True,
-          max_iterations: int | None = None) -> dict[str, Any]:
+          max_iterations: int | None = None, module: str = "rllib") -> dict[str, Any]:
     """Train with a plain ``algo.train()`` loop until the budget is reached; returns the summary.
 
-    Ray must be initialised (see :func:`init_ray`). ``max_iterations`` caps the loop (tests).
+    Ray must be initialised (see :func:`init_ray`). ``max_iterations`` caps the loop (tests);
+    ``module`` picks the RLModule (:data:`~trainers.rllib.algorithm.MODULES`).
     The driver's torch uses ``train_config.torch_threads`` threads (remote env runners get one
     thread each from Ray); small MLPs are several times slower with more threads on two cores.
     """
@@ -49,7 +50,7 @@ def train(train_config: TrainConfig, env_config: EnvConfig, out: str | Path, *, 
     out.mkdir(parents=True, exist_ok=True)
     total = budget_env_steps(train_config, env_config)
     config = build_algo_config(train_config, env_config, num_env_runners=num_env_runners,
-                               envs_per_env_runner=envs_per_env_runner, total_env_steps=total)
+                               envs_per_env_runner=envs_per_env_runner, total_env_steps=total, module=module)
     started = time.perf_counter()
     algo = config.build_algo()
     build_s = time.perf_counter() - started
@@ -87,7 +88,8 @@ def train(train_config: TrainConfig, env_config: EnvConfig, out: str | Path, *, 
     summary = {"backend": "rllib", "layout": train_config.layout, "checkpoint": str(ckpt),
                "iterations": iteration, "build_s": build_s, "train_wall_s": time.perf_counter() - train_started,
                "final": history[-1] if history else {},
-               "num_env_runners": num_env_runners, "envs_per_env_runner": config.num_envs_per_env_runner}
+               "num_env_runners": num_env_runners, "envs_per_env_runner": config.num_envs_per_env_runner,
+               "module": module}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
