@@ -46,8 +46,13 @@ def test_an_abbreviated_option_is_refused_with_the_option_it_may_mean(argv, sugg
 
 
 def test_a_clean_run_leaves_no_lock_file(trained_run):
-    assert sorted(p.name for p in trained_run.iterdir()) == ["checkpoint.pt", "config.yaml", "episodes.csv",
-                                                            "metrics.csv", "tb"]
+    left = sorted(p.name for p in trained_run.iterdir())
+    assert left == ["checkpoint.pt", "config.yaml", "episodes.csv", "metrics.csv", "tb"]
+    # The README's list of what a finished run directory holds, and docs/training.md's table, name each.
+    readme = re.search(r"A finished run\s+directory holds (.*?);", (ROOT / "README.md").read_text(), re.S)
+    assert readme and set(left) <= {name.rstrip("/") for name in re.findall(r"`([^`]+)`", readme[1])}
+    training = (ROOT / "docs" / "training.md").read_text().split("## What a run directory holds", 1)[1]
+    assert set(left) <= {name.rstrip("/") for name in re.findall(r"^\| `([^`]+)` \|", training, re.M)}
 
 
 def test_removing_the_lock_file_never_lets_two_processes_hold_a_directory(tmp_path, monkeypatch):

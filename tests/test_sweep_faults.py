@@ -69,6 +69,51 @@ def test_the_workers_of_a_killed_sweep_die_with_it_and_let_go_of_their_jobs(tmp_
                 os.kill(pid, signal.SIGKILL)
 
 
+HOLD_FOR_A_MOMENT = """
+import sys
+import time
+
+from trainers.rundir import hold_directory
+
+with hold_directory(sys.argv[1]):
+    print("held", flush=True)
+    time.sleep(float(sys.argv[2]))
+"""
+
+
+class _Stopped(Exception):
+    pass
+
+
+def test_a_job_waits_for_the_lock_of_a_dying_worker_instead_of_failing(tmp_path, monkeypatch):
+    """A worker of a sweep killed a moment ago may hold its job's run directory while it dies: the
+    rerun's job waits for the lock to be let go (up to 10 s), then trains there (without the wait it
+    met the holder: DirectoryInUse, a failed job)."""
+    from trainers import loop
+    from trainers.experiments.jobs import make_jobs, run_job
+
+    experiment = spec.load_experiment("users", quick=True, methods=["hybrid"], sweep_values=[4], seeds=1)
+    job = next(job for job in make_jobs(experiment) if job.method == "hybrid")
+    run_dir = tmp_path / "users" / "runs" / job.stem
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_FOR_A_MOMENT, str(run_dir), "1.5"], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        seen = []
+
+        def train(train_config, env_config, out_dir, **options):
+            seen.append(lock_holder(out_dir))
+            raise _Stopped
+
+        monkeypatch.setattr(loop, "train", train)
+        with pytest.raises(_Stopped):
+            run_job(job, tmp_path / "users")
+        assert seen == [None]  # the holder had let go before the job trained
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 def test_a_sweep_with_learners_is_refused_in_one_line_without_torch(tmp_path):
     code = ("import sys; sys.modules['torch'] = None\n"  # `import torch` fails as on a core-only install
             "from trainers.experiments.cli import main\n"
