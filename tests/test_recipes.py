@@ -12,7 +12,13 @@ import pytest
 
 pytest.importorskip("torch")
 
-from trainers.recipes.common import deterministic_policy, evaluate_result, native_networks, recipe_train_config  # noqa: E402
+from trainers.recipes.common import (  # noqa: E402
+    deterministic_policy,
+    evaluate_result,
+    native_networks,
+    recipe_train_config,
+    training_episode_summary,
+)
 from uav_marl.actions import CHANNEL_AGENT, CONTINUOUS_AGENT  # noqa: E402
 from uav_marl.config import EnvConfig  # noqa: E402
 from uav_marl.vector import UAVSemComVector  # noqa: E402
@@ -45,6 +51,13 @@ def check_trained(result, steps: int, seed: int) -> None:
     untrained = native_networks(UAVSemComVector(1, "hybrid", CONFIG), recipe_train_config(seed, steps))
     before = deterministic_policy({a: net[0] for a, net in untrained.items()})(observations, sim)
     assert not np.allclose(before[CONTINUOUS_AGENT], actions[CONTINUOUS_AGENT])
+
+
+def test_training_summary_is_over_the_last_finished_episodes():
+    episodes = [(100.0, False)] * 50 + [(30.0, True)] * 60 + [(40.0, True)] * 40
+    assert training_episode_summary(episodes) == {"train_mission_time_s": 34.0, "train_success": 1.0}
+    assert training_episode_summary(np.array(episodes), last=150)["train_success"] == pytest.approx(100 / 150)
+    assert training_episode_summary([]) == {}
 
 
 @needs("skrl")

@@ -73,6 +73,23 @@ def deterministic_policy(actors: Mapping[str, Any]) -> Policy:
     return policy
 
 
+def training_episode_summary(episodes: Any, last: int = 100) -> dict[str, float]:
+    """``train_mission_time_s`` and ``train_success``: the means over the ``last`` finished training
+    episodes, given as (mission_time_s, success) rows in the order they ended; {} without any."""
+    recent = np.asarray(episodes, dtype=np.float64).reshape(-1, 2)[-last:]
+    if not len(recent):
+        return {}
+    return {"train_mission_time_s": float(recent[:, 0].mean()), "train_success": float(recent[:, 1].mean())}
+
+
+def native_recipe_result(library: str, networks: Mapping[str, tuple[Any, Any]], env_steps: int,
+                         train_wall_s: float, settings: dict[str, Any], episodes: Any) -> RecipeResult:
+    """The :class:`RecipeResult` of a recipe that trained :func:`native_networks`: the deterministic
+    policy of their actors, ``settings`` with the :func:`training_episode_summary` of ``episodes``."""
+    policy = deterministic_policy({agent: actor for agent, (actor, _) in networks.items()})
+    return RecipeResult(library, policy, env_steps, train_wall_s, {**settings, **training_episode_summary(episodes)})
+
+
 def recipe_train_config(seed: int, steps: int, **changes: Any) -> TrainConfig:
     """configs/train/hybrid.yaml's values (the TrainConfig defaults) with the seed and step budget."""
     return TrainConfig(seed=seed, episodes=None, steps=steps).replace(**changes)
@@ -124,5 +141,5 @@ def run_recipe(train: Callable[..., RecipeResult], argv: list[str] | None, descr
 
 
 __all__ = ["CHANNEL_AGENT", "CONTINUOUS_AGENT", "EVAL_EPISODES", "EVAL_SEED", "RecipeResult", "actor_output",
-           "deterministic_policy", "evaluate_result", "native_networks", "recipe_train_config",
-           "run_recipe"]
+           "deterministic_policy", "evaluate_result", "native_networks", "native_recipe_result",
+           "recipe_train_config", "run_recipe", "training_episode_summary"]

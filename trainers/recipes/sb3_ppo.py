@@ -27,7 +27,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from trainers.recipes.common import RecipeResult, recipe_train_config, run_recipe
+from trainers.recipes.common import RecipeResult, recipe_train_config, run_recipe, training_episode_summary
 from uav_marl.config import EnvConfig
 from uav_marl.curriculum import DataCurriculum
 from uav_marl.integrations.sb3 import UAVSemComVecEnv
@@ -83,10 +83,7 @@ def train(env_config: EnvConfig, steps: int, seed: int = 0, num_envs: int = 64, 
     started = time.perf_counter()
     model.learn(total_timesteps=updates * batch)
     wall = time.perf_counter() - started
-    settings: dict[str, Any] = {"num_envs": num_envs, "n_steps": n_steps}
-    if env.episodes:
-        recent = np.array(env.episodes[-100:])
-        settings.update(train_mission_time_s=float(recent[:, 0].mean()), train_success=float(recent[:, 1].mean()))
+    settings = {"num_envs": num_envs, "n_steps": n_steps, **training_episode_summary(env.episodes)}
     return RecipeResult("SB3 PPO (centralised)", central_policy(model, raw.venv.codec), int(model.num_timesteps),
                         wall, settings)
 

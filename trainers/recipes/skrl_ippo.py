@@ -37,8 +37,8 @@ from trainers.recipes.common import (
     CHANNEL_AGENT,
     RecipeResult,
     actor_output,
-    deterministic_policy,
     native_networks,
+    native_recipe_result,
     recipe_train_config,
     run_recipe,
 )
@@ -203,12 +203,9 @@ def train(env_config: EnvConfig, steps: int, seed: int = 0, env: str = "batched"
     started = time.perf_counter()
     trainer.train()
     wall = time.perf_counter() - started
-    settings = {"env": env, "num_envs": copies, "rollouts": rollouts}
-    if isinstance(wrapped, BatchedSkrlEnv) and wrapped.episodes:
-        recent = np.array(wrapped.episodes[-100:])
-        settings.update(train_mission_time_s=float(recent[:, 0].mean()), train_success=float(recent[:, 1].mean()))
-    return RecipeResult("skrl IPPO", deterministic_policy({a: net[0] for a, net in networks.items()}),
-                        vector_steps * copies, wall, settings)
+    episodes = wrapped.episodes if isinstance(wrapped, BatchedSkrlEnv) else []
+    return native_recipe_result("skrl IPPO", networks, vector_steps * copies, wall,
+                                {"env": env, "num_envs": copies, "rollouts": rollouts}, episodes)
 
 
 def add_arguments(parser: Any) -> None:

@@ -35,8 +35,8 @@ from torchrl.objectives import ClipPPOLoss, ValueEstimators
 from trainers.recipes.common import (
     CHANNEL_AGENT,
     RecipeResult,
-    deterministic_policy,
     native_networks,
+    native_recipe_result,
     recipe_train_config,
     run_recipe,
 )
@@ -179,12 +179,9 @@ def train(env_config: EnvConfig, steps: int, seed: int = 0, env: str = "batched"
         collector.update_policy_weights_()
     wall = time.perf_counter() - started
     collector.shutdown()
-    settings: dict[str, Any] = {"env": env, "batch_steps": batch_steps}
-    if finished:
-        recent = torch.cat(finished)[-100:]
-        settings.update(train_mission_time_s=float(recent[:, 0].mean()), train_success=float(recent[:, 1].mean()))
-    return RecipeResult("TorchRL PPO", deterministic_policy({a: net[0] for a, net in networks.items()}),
-                        batches * batch_steps, wall, settings)
+    episodes = torch.cat(finished).numpy() if finished else []
+    return native_recipe_result("TorchRL PPO", networks, batches * batch_steps, wall,
+                                {"env": env, "batch_steps": batch_steps}, episodes)
 
 
 def add_arguments(parser: Any) -> None:
