@@ -17,9 +17,10 @@ seeded ``trainers.recipes.common.EVAL_SEED + i``, with greedy and the planner on
 for the same env steps, one after the other in this call, and appends their env-steps/s (training
 throughput: sampling and updates, 2048 env steps per update on both paths).
 
-``table`` prints the Markdown tables of docs/interop.md: per library the median over seeds of
-env-steps/s, mission time, ratio to the planner (with the Student-t 95% CI of the mean over seeds) and
-the success rate of the worst seed; per speed pair the two rates and their ratio.
+``table`` prints the Markdown tables of docs/interop.md: per library (and RLlib module, the record's
+``settings.module``) and budget the median over seeds of env-steps/s, mission time, ratio to the
+planner (with the Student-t 95% CI of the mean over seeds) and the success rate of the worst seed;
+per speed pair the two rates and their ratio.
 """
 
 from __future__ import annotations
@@ -114,18 +115,21 @@ def _median_ci(values: list[float], digits: int) -> str:
 
 def learning_table(records: list[dict[str, Any]]) -> list[str]:
     """One row per (library, budget) of the evaluated batched runs (see the module docstring)."""
-    groups: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
     for r in records:
         if r.get("evaluation") and r["env"] == "batched":
-            groups.setdefault((r["key"], r["budget_steps"]), []).append(r)
+            module = (r.get("settings") or {}).get("module", "")
+            groups.setdefault((r["key"], module, r["budget_steps"]), []).append(r)
     lines = ["| library | seeds | env steps | env-steps/s | mission time s | / planner | success (worst seed) "
              "| planner s |", "|---|---|---|---|---|---|---|---|"]
-    for (_key, budget), runs in sorted(groups.items(), key=lambda item: (LIBRARIES.index(item[0][0]), item[0][1])):
+    for (_key, module, budget), runs in sorted(groups.items(),
+                                               key=lambda item: (LIBRARIES.index(item[0][0]), *item[0][1:])):
         reports = [r["evaluation"] for r in runs]
         times = [rep["policy"]["mission_time_s"]["mean"] for rep in reports]
         ratios = [rep["ratio_to_planner"] for rep in reports]
         planner = [rep["references"]["planner"]["mission_time_s"]["mean"] for rep in reports]
-        lines.append(f"| {runs[0]['library']} | {len(runs)} | {budget} | "
+        label = f"{runs[0]['library']} ({module} module)" if module else runs[0]["library"]
+        lines.append(f"| {label} | {len(runs)} | {budget} | "
                      f"{np.median([r['env_steps_per_s'] for r in runs]):.0f} | {_median_ci(times, 2)} | "
                      f"{_median_ci(ratios, 3)} | {min(rep['policy']['success_rate'] for rep in reports):.0%} | "
                      f"{np.mean(planner):.2f} |")

@@ -184,5 +184,9 @@ def test_library_tables_report_medians_and_the_worst_seed():
     assert skrl_row[1] == "3" and skrl_row[3] == "1000"  # seeds, median env-steps/s
     assert skrl_row[5].startswith("1.100 (1.150 ± ")  # median ratio, then mean and CI over seeds
     assert skrl_row[6] == "97%"  # the worst seed's success
+    rllib = [_record("rllib", s, r, 1.0, 1000.0, settings={"module": m}) for s, r, m in
+             [(0, 1.30, "rllib"), (0, 1.07, "native"), (1, 1.09, "native")]]
+    rows = libraries.learning_table(rllib)[2:]
+    assert [row.split(" | ")[:2] for row in rows] == [["| rllib (native module)", "2"], ["| rllib (rllib module)", "1"]]
     speed = libraries.speed_table(records)
     assert speed[2] == "| skrl | 1000 | 1500 | 100 | 15.0x |"
