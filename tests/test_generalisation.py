@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -170,3 +171,45 @@ def test_the_committed_generalisation_rows_are_rows_of_the_packaged_spec():
               for seed in range(experiment.spec.seeds) for n in experiment.spec.eval_num_users}
     rows = read_rows(Path(__file__).resolve().parents[1] / "results" / "generalisation" / "runs.csv")
     assert rows and {row["config_hash"] for row in rows} <= wanted
+
+
+def _zero_move_outputs(actor: torch.nn.Module) -> None:
+    """Zero the learned parts of the move mean: the target's scores and the residual move output."""
+    with torch.no_grad():
+        for p in actor.target_move.parameters():
+            p.zero_()
+        head = actor.global_head if hasattr(actor, "global_head") else actor.head
+        head.weight[-2:] = 0.0
+        head.bias[-2:] = 0.0
+
+
+@pytest.mark.parametrize("network", ["mlp", "deepsets"])
+def test_the_target_move_heads_fly_to_their_target_and_need_positions(network):
+    """move_head data_attention (what 'auto' picks where positions are observed) with its learned parts
+    at zero steps toward the data-weighted centroid of the users, as greedy does; 'attention' toward
+    their plain mean. Without observed positions 'auto' is the MLP move (no new parameter) and an
+    attention head is refused."""
+    from trainers.ppo import make_ppo_learner
+    from uav_marl.actions import action_from_move
+    from uav_marl.layout import layout_named
+
+    env = EnvConfig(num_users=4, randomize_users=True, max_speed_mps=150.0)
+    sim = UAVSemComVector(6, "hybrid", env)
+    obs, _ = sim.reset(seed=3)
+    for _ in range(3):  # some data delivered, unevenly
+        obs, *_ = sim.step({a: np.stack([sim.action_space(a).sample() for _ in range(6)]) for a in sim.agents})
+    remaining = np.asarray(sim.remaining_bits, dtype=np.float64)
+    for head, weights in (("auto", remaining), ("attention", np.ones_like(remaining))):
+        config = TrainConfig(network=network, move_head=head)
+        learner = make_ppo_learner(layout_named("hybrid"), CONTINUOUS_AGENT, config, env, seed=0)
+        _zero_move_outputs(learner.actor)
+        target = np.einsum("bn,bnk->bk", weights, sim.users_xy_m) / weights.sum(-1, keepdims=True)
+        expected = action_from_move(target - sim.uav_xy_m, env.max_move_m)
+        assert np.abs(expected).min() < 0.9  # targets within one slot's reach: the gain is checked too
+        np.testing.assert_allclose(learner.predict(obs[CONTINUOUS_AGENT])[:, -2:], expected, atol=1e-4)
+    fixed = EnvConfig(num_users=4)
+    learner = make_ppo_learner(layout_named("hybrid"), CONTINUOUS_AGENT, TrainConfig(network=network), fixed, seed=0)
+    assert not any("target_move" in name for name, _ in learner.actor.named_parameters())
+    with pytest.raises(ConfigError, match="move_head: 'data_attention' needs the users' positions observed"):
+        make_ppo_learner(layout_named("hybrid"), CONTINUOUS_AGENT, TrainConfig(network=network,
+                                                                               move_head="data_attention"), fixed, 0)

@@ -27,6 +27,7 @@ from uav_marl.config import spec as _spec
 from uav_marl.vector import LAYOUTS
 
 MAX_HIDDEN_LAYERS = 8
+MOVE_HEADS = ("auto", "mlp", "attention", "data_attention")
 #: (low, high) of a Gaussian head's log std where it is a free parameter: the allowed log_std_init values,
 #: and the range the parameter is clamped to while learning (trainers.networks; the per-user networks).
 LOG_STD_BOUNDS = (-20.0, 2.0)
@@ -132,6 +133,13 @@ class TrainConfig:
                                            "each N with its own num_envs copies whose episodes go on at its next "
                                            "turn; empty: the env's num_users alone; needs network 'deepsets'",
                                            low=1, high=64)
+    move_head: str = _spec("auto", "the continuous agent's UAV-move mean: 'mlp' (an output of the actor like "
+                           "every other entry), 'attention' (plus the step to a target point, the users' positions "
+                           "weighted by a softmax of learned per-user scores) or 'data_attention' (the same with "
+                           "log U_res,n / U added to each score: untrained, it flies to the data-weighted centroid "
+                           "of the users, greedy's flight); the attention heads need the users' positions observed; "
+                           "'auto': data_attention where they are (randomize_users or observe_user_positions), else "
+                           "mlp (docs/training.md)", choices=MOVE_HEADS)
     initial_power: str = _spec("max", "where the power dimensions' mean starts: 'max' (the head's bias at "
                                "the top of the range, P_max: the equal-power point, which the planner finds "
                                "optimal, docs/model.md) or 'mid' (CleanRL's zero-mean head, P_max / 2)",
@@ -195,6 +203,17 @@ class TrainConfig:
 # (trainers.rllib.algorithm.check_supported).
 RLLIB_BASE_VALUES: dict[str, Any] = {"channel_head": "mlp", "utility_advantage": False, "initial_power": "mid",
                                      "model_scale_log_std_init": None, "curriculum_data_fraction": 1.0}
+
+
+def resolved_move_head(config: TrainConfig, env_config: EnvConfig) -> str:
+    """The move head ``config.move_head`` names on ``env_config`` ('auto' resolved); ConfigError for an
+    attention head where the users' positions are not observed."""
+    if config.move_head == "auto":
+        return "data_attention" if env_config.observes_positions else "mlp"
+    if config.move_head != "mlp" and not env_config.observes_positions:
+        raise ConfigError(f"move_head: {config.move_head!r} needs the users' positions observed; set "
+                          f"randomize_users=true or observe_user_positions=true (or move_head mlp)")
+    return config.move_head
 
 
 def field_docs() -> list[tuple[str, Any, str, str]]:

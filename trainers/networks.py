@@ -23,6 +23,8 @@ from trainers.distributions import CategoricalDist, DiagGaussianDist, RaggedCate
 #: parameter's range is trainers.config.LOG_STD_BOUNDS).
 HEAD_LOG_STD_BOUNDS = (-5.0, 2.0)
 PAIR_FEATURES = 5  # per (user, channel) inputs of the per_user channel heads (see pair_features)
+# log(U_res / U) of a finished user in data_attention's prior: its weight is 1e-6 of a user with all its data left.
+REMAINING_FLOOR = 1e-6
 
 
 def layer_init(layer: nn.Linear, gain: float = math.sqrt(2.0)) -> nn.Linear:
@@ -74,6 +76,43 @@ def pair_features(remaining: torch.Tensor, cnr: torch.Tensor) -> torch.Tensor:
                         torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
 
 
+class TargetMove(nn.Module):
+    """The step toward a target point that ``move_head: attention`` / ``data_attention`` adds to the
+    UAV-move mean: target = sum_n w_n x_n over the observed user positions, w = softmax(s + prior),
+    s_n a learned per-user score, prior_n = log(U_res,n / U) for 'data_attention' (else 0), and the
+    step gain (target - x_uav), in action units. ``gain`` = L / (2 V_max t_slot) turns an offset in
+    the observation's position units (2 x / L - 1) into the move action that covers it in one slot,
+    so a target within reach is reached and a farther one approached at full speed per axis (eq. 18
+    clips each axis). The scores' layer starts small: untrained, the target is the users' plain mean
+    ('attention') or the data-weighted centroid ('data_attention').
+
+    ``num_users`` N: the scores are one layer from the whole observation's features (..., in_dim) to
+    (..., N); None: from each user's own features (..., N, in_dim), one layer shared by the users."""
+
+    def __init__(self, in_dim: int, num_users: int | None, gain: float, data_prior: bool) -> None:
+        super().__init__()
+        self.per_user = num_users is None
+        self.scores = layer_init(nn.Linear(in_dim, 1 if self.per_user else num_users), 0.01)
+        self.gain, self.data_prior = float(gain), bool(data_prior)
+
+    def forward(self, features: torch.Tensor, remaining: torch.Tensor, users_xy: torch.Tensor,
+                uav_xy: torch.Tensor) -> torch.Tensor:
+        """(..., 2) step; remaining (..., N), users_xy (..., N, 2), uav_xy (..., 2)."""
+        scores = self.scores(features)
+        if self.per_user:
+            scores = scores.squeeze(-1)
+        if self.data_prior:
+            scores = scores + torch.log(remaining.clamp_min(REMAINING_FLOOR))
+        weights = torch.softmax(scores, -1)
+        target = (weights.unsqueeze(-1) * users_xy).sum(-2)
+        return self.gain * (target - uav_xy)
+
+
+def move_gain(env_config) -> float:
+    """TargetMove's gain for ``env_config``: L / (2 V_max t_slot) (0 where the UAV cannot move)."""
+    return env_config.area_size_m / (2.0 * env_config.max_move_m) if env_config.max_move_m > 0 else 0.0
+
+
 class Actor(nn.Module):
     """MLP body and a head shaped by the action space; ``forward`` returns a distribution.
 
@@ -87,7 +126,7 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, action_space: spaces.Space, config: TrainConfig,
                  user_channels: tuple[int, int] | None = None, initial_mean: np.ndarray | None = None,
-                 model_scale_dims: int = 0) -> None:
+                 model_scale_dims: int = 0, move_target: tuple[int, int, float, bool] | None = None) -> None:
         super().__init__()
         self.body, width = mlp(obs_dim, config.hidden_sizes, config.activation)
         self.kind: str
@@ -133,6 +172,14 @@ class Actor(nn.Module):
                                  "and an observation that starts with the remaining data and the CNR block")
             self.pair_body, pair_width = mlp(width + PAIR_FEATURES, (32,), config.activation)
             self.head = layer_init(nn.Linear(pair_width, 1), 0.01)
+        self.move_users = None
+        if move_target is not None:
+            n, m, gain, data_prior = move_target
+            if self.kind != "gaussian" or out < 2 or obs_dim < n + n * m + 2 + 2 * n:
+                raise ValueError("move_target needs a Box action ending with the UAV move and an "
+                                 f"observation holding the UAV's and the {n} users' positions after the CNR block")
+            self.move_users = (n, m)
+            self.target_move = TargetMove(width, n, gain, data_prior)
 
     def forward(self, obs: torch.Tensor,
                 pairs: torch.Tensor | None = None) -> CategoricalDist | RaggedCategoricalDist | DiagGaussianDist:
@@ -146,6 +193,8 @@ class Actor(nn.Module):
             return CategoricalDist(out.reshape(*out.shape[:-1], len(self.sizes), self.sizes[0]))
         if self.kind == "ragged":
             return RaggedCategoricalDist(out, self.sizes)
+        if self.move_users is not None:
+            out = torch.cat([out[..., :-2], out[..., -2:] + self._target_step(obs, features)], -1)
         if self.state_dependent_std:
             log_std = torch.clamp(self.log_std_head(features), *HEAD_LOG_STD_BOUNDS)
         else:
@@ -153,6 +202,14 @@ class Actor(nn.Module):
             # bound, until exp(log_std) overflows and the actions are NaN (within the range, the identity).
             log_std = torch.clamp(self.log_std, *LOG_STD_BOUNDS)
         return DiagGaussianDist(out, log_std, squash=self.squash)
+
+    def _target_step(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """TargetMove's step, reading the continuous observation's remaining data, UAV position and
+        user positions (uav_marl.vector's layout)."""
+        n, m = self.move_users
+        uav = n + n * m
+        users = obs[..., uav + 2:uav + 2 + 2 * n].reshape(*obs.shape[:-1], n, 2)
+        return self.target_move(features, obs[..., :n], users, obs[..., uav:uav + 2])
 
     def pair_features(self, obs: torch.Tensor) -> torch.Tensor:
         """(..., N, M + 1, PAIR_FEATURES) :func:`pair_features` of the observation's remaining data and

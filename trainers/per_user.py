@@ -35,9 +35,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from trainers.config import LOG_STD_BOUNDS, TrainConfig
+from trainers.config import LOG_STD_BOUNDS, TrainConfig, resolved_move_head
 from trainers.distributions import CategoricalDist, DiagGaussianDist
-from trainers.networks import PAIR_FEATURES, initial_log_std, layer_init, mlp, pair_features
+from trainers.networks import PAIR_FEATURES, TargetMove, initial_log_std, layer_init, mlp, move_gain, pair_features
 from uav_marl.actions import CHANNEL_AGENT, POWER_AGENT
 from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.layout import PowerSource, layout_named
@@ -85,6 +85,12 @@ class ObservationLayout:
             raise ValueError(f"observation of {obs_dim} entries does not fit N users of {per_user} entries and "
                              f"{self.global_dim} global ones (M = {self.num_channels})")
         return users
+
+    def users_xy(self, obs: torch.Tensor) -> torch.Tensor:
+        """(..., N, 2) the users' observed positions (``positions`` layouts only)."""
+        n, m = self.num_users(obs.shape[-1]), self.num_channels
+        start = n + n * m + 2
+        return obs[..., start:start + 2 * n].reshape(*obs.shape[:-1], n, 2)
 
     def split(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(tokens (..., N, token_dim), global entries (..., global_dim), remaining (..., N), CNR (..., N, M))."""
@@ -159,6 +165,10 @@ class PerUserActor(nn.Module):
         if self.globals:
             self.global_head = self._head(width + self.encoder.layout.global_dim, mean[dim - self.globals:])
             self.global_log_std = nn.Parameter(log_std[dim - self.globals:].clone())
+        self.target_move = None
+        head = resolved_move_head(config, env_config)
+        if head != "mlp" and agent != POWER_AGENT:
+            self.target_move = TargetMove(width, None, move_gain(env_config), head == "data_attention")
 
     @staticmethod
     def _head(width: int, bias: np.ndarray) -> nn.Linear:
@@ -180,7 +190,10 @@ class PerUserActor(nn.Module):
         log_std = torch.clamp(self.user_log_std, *LOG_STD_BOUNDS).repeat_interleave(n)
         if self.globals:
             pooled = torch.cat([z.mean(-2), glob], -1)
-            user_mean = torch.cat([user_mean, self.global_head(pooled)], -1)
+            move = self.global_head(pooled)
+            if self.target_move is not None:
+                move = move + self.target_move(z, remaining, self.encoder.layout.users_xy(obs), glob[..., :2])
+            user_mean = torch.cat([user_mean, move], -1)
             log_std = torch.cat([log_std, torch.clamp(self.global_log_std, *LOG_STD_BOUNDS)])
         return DiagGaussianDist(user_mean, log_std, squash=self.squash)
 

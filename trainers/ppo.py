@@ -25,8 +25,8 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
-from trainers.config import TrainConfig
-from trainers.networks import Actor, Critic
+from trainers.config import TrainConfig, resolved_move_head
+from trainers.networks import Actor, Critic, move_gain
 from trainers.per_user import per_user_networks
 from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.layout import Layout
@@ -127,12 +127,14 @@ class PPOLearner:
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Space, config: TrainConfig,
                  seed: int = 0, utility_dims: int = 0, user_channels: tuple[int, int] | None = None,
                  initial_mean: np.ndarray | None = None, model_scale_dims: int = 0,
-                 networks: tuple[nn.Module, nn.Module, nn.Module | None] | None = None) -> None:
+                 networks: tuple[nn.Module, nn.Module, nn.Module | None] | None = None,
+                 move_target: tuple[int, int, float, bool] | None = None) -> None:
         self.config = config
         self.action_space = action_space
         self.obs_dim = int(np.prod(observation_space.shape))
         if networks is None:
-            self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean, model_scale_dims)
+            self.actor = Actor(self.obs_dim, action_space, config, user_channels, initial_mean, model_scale_dims,
+                               move_target)
             self.critic = Critic(self.obs_dim, config)
         else:
             self.actor, self.critic, utility_critic = networks
@@ -421,4 +423,15 @@ def make_ppo_learner(layout: Layout, agent: str, train_config: TrainConfig, env_
     return PPOLearner(obs_spaces[agent], action_space, train_config, seed=seed, utility_dims=utility_dims,
                       user_channels=(env_config.num_users, env_config.num_channels)
                       if per_user and networks is None else None,
-                      initial_mean=initial_mean, model_scale_dims=etas, networks=networks)
+                      initial_mean=initial_mean, model_scale_dims=etas, networks=networks,
+                      move_target=move_target(agent, train_config, env_config) if networks is None else None)
+
+
+def move_target(agent: str, train_config: TrainConfig,
+                env_config: EnvConfig) -> tuple[int, int, float, bool] | None:
+    """(N, M, gain, data prior) of the MLP actor's TargetMove where ``move_head`` resolves to an attention head (the
+    continuous agent only), else None (:func:`trainers.config.resolved_move_head`)."""
+    head = resolved_move_head(train_config, env_config)
+    if head == "mlp" or agent != CONTINUOUS_AGENT:
+        return None
+    return env_config.num_users, env_config.num_channels, move_gain(env_config), head == "data_attention"

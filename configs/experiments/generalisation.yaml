@@ -11,13 +11,20 @@ eval_num_users: [4, 5, 6, 7, 8, 10, 12, 16]
 env_config: default.yaml
 env:
   randomize_users: true
-# learners: name -> {num_users: N it trains at, train: TrainConfig values}
+# learners: name -> {num_users: N it trains at, train: TrainConfig values}. The first five fly with
+# move_head mlp (the move an output of the actor, as before the option existed); the data_attention ones
+# with the target-point move head, the default (move_head auto) where positions are observed.
 learners:
-  mlp_n5: {num_users: 5, train: {network: mlp}}
-  deepsets_n5: {num_users: 5, train: {network: deepsets}}
-  mlp_n8: {num_users: 8, train: {network: mlp}}
-  deepsets_n8: {num_users: 8, train: {network: deepsets}}
-  deepsets_mix: {num_users: 5, train: {network: deepsets, num_users_mix: [4, 5, 6, 7, 8]}}
+  mlp_n5: {num_users: 5, train: {network: mlp, move_head: mlp}}
+  deepsets_n5: {num_users: 5, train: {network: deepsets, move_head: mlp}}
+  mlp_n8: {num_users: 8, train: {network: mlp, move_head: mlp}}
+  deepsets_n8: {num_users: 8, train: {network: deepsets, move_head: mlp}}
+  deepsets_mix: {num_users: 5, train: {network: deepsets, num_users_mix: [4, 5, 6, 7, 8], move_head: mlp}}
+  attention_n5: {num_users: 5, train: {network: mlp, move_head: attention}}
+  data_attention_n5: {num_users: 5, train: {network: mlp, move_head: data_attention}}
+  data_attention_n8: {num_users: 8, train: {network: mlp, move_head: data_attention}}
+  deepsets_data_attention_mix: {num_users: 5, train: {network: deepsets, num_users_mix: [4, 5, 6, 7, 8],
+                                                      move_head: data_attention}}
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   seeds: 1

@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="the spec's quick profile: tiny budgets, seconds")
     parser.add_argument("--out", default="results", help="results root; files go to OUT/NAME/ (default results)")
     parser.add_argument("--config", help="an experiment YAML to use instead of the packaged experiments/NAME.yaml")
+    parser.add_argument("--max-runs", type=int, default=None, metavar="K",
+                        help="generalisation: train at most K missing runs this call (one at a time on a shared "
+                        "machine), then write the outputs; a later call goes on")
     parser.add_argument("--plot-only", action="store_true", help="rebuild summary.csv and figure.png only")
     parser.add_argument("--dry-run", action="store_true", help="list the jobs and how many are pending")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -187,8 +190,10 @@ def _generalisation(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) / "generalisation"
     with hold_directory(out, "results folder"):
-        report = run_generalisation(experiment, args.out, log=print if not args.no_progress else lambda *_: None)
-    print(f"generalisation: {report['ran']} rows evaluated in {report['elapsed_s']:.1f} s; wrote "
+        report = run_generalisation(experiment, args.out, log=print if not args.no_progress else lambda *_: None,
+                                    max_runs=args.max_runs)
+    print(f"generalisation: {report['trained']} runs trained, {report['ran']} rows evaluated in "
+          f"{report['elapsed_s']:.1f} s; {report['pending']} runs pending; wrote "
           f"{out / 'runs.csv'}, {out / 'summary.csv'}, {out / 'figure.png'} and {out / 'claims.md'}")
     return 0
 

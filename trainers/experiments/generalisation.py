@@ -120,17 +120,28 @@ def load_generalisation(path: str | Path | None = None, quick: bool = False, **o
     return experiment
 
 
+#: TrainConfig options added since the first rows were measured, left out of the hashes while they
+#: hold the value those rows trained with.
+ADDED_SINCE_FIRST_ROWS = {"move_head": "mlp"}
+
+
+def hashed_train(experiment: Generalisation, learner: Learner, seed: int) -> dict[str, Any]:
+    """The TrainConfig values a learner's hashes hold (``ADDED_SINCE_FIRST_ROWS`` left out at their value)."""
+    return {k: v for k, v in as_dict(experiment.train_config(learner, seed)).items()
+            if ADDED_SINCE_FIRST_ROWS.get(k, object()) != v}
+
+
 def run_name(experiment: Generalisation, learner: Learner, seed: int) -> str:
     """The folder of a learner's run under ``runs/``, named by what it trains with: a changed learner
     trains anew instead of resuming a run of other settings."""
-    train = {k: v for k, v in as_dict(experiment.train_config(learner, seed)).items() if k != "learner_workers"}
+    train = {k: v for k, v in hashed_train(experiment, learner, seed).items() if k != "learner_workers"}
     payload = json.dumps({"train": train, "env": as_dict(experiment.train_env(learner))}, sort_keys=True)
     return f"{learner.name}_s{seed}_{hashlib.sha256(payload.encode()).hexdigest()[:8]}"
 
 
 def config_hash(experiment: Generalisation, learner: Learner, seed: int, num_users: int) -> str:
     """What a row's numbers depend on: the training configs, the evaluation N and episodes."""
-    payload = {"train": as_dict(experiment.train_config(learner, seed)), "env": as_dict(experiment.train_env(learner)),
+    payload = {"train": hashed_train(experiment, learner, seed), "env": as_dict(experiment.train_env(learner)),
                "num_users": num_users, "eval_episodes": experiment.spec.eval_episodes, "held_out": HELD_OUT_SEED}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -175,8 +186,9 @@ def _references(env: EnvConfig, episodes: int) -> dict[str, dict[str, np.ndarray
 
 
 def run_generalisation(experiment: Generalisation, out_root: str | Path = "results",
-                       log: Any = print) -> dict[str, Any]:
-    """Train what is missing, evaluate the missing rows, then write summary.csv, figure.png, claims.md."""
+                       log: Any = print, max_runs: int | None = None) -> dict[str, Any]:
+    """Train what is missing (at most ``max_runs`` runs; None: all), evaluate their missing rows, then
+    write summary.csv, figure.png, claims.md. Returns the runs trained and those left pending."""
     from trainers.loop import scope_of, train
     from trainers.policy_scope import check_scope
 
@@ -184,7 +196,7 @@ def run_generalisation(experiment: Generalisation, out_root: str | Path = "resul
     out.mkdir(parents=True, exist_ok=True)
     done = {row["config_hash"] for row in read_rows(out / "runs.csv")}
     references: dict[int, dict[str, dict[str, np.ndarray]]] = {}
-    started, ran = time.perf_counter(), 0
+    started, ran, trained, pending = time.perf_counter(), 0, 0, 0
     for learner in experiment.learners:
         for seed in range(experiment.spec.seeds):
             cfg, train_env = experiment.train_config(learner, seed), experiment.train_env(learner)
@@ -199,6 +211,10 @@ def run_generalisation(experiment: Generalisation, out_root: str | Path = "resul
                     points.append((n, env))
             if not points:
                 continue
+            if max_runs is not None and trained >= max_runs:
+                pending += 1
+                continue
+            trained += 1
             result = train(cfg, train_env, out_dir=out / "runs" / run_name(experiment, learner, seed), resume=True)
             policy = result.policy(deterministic=True)
             for n, env in points:
@@ -214,7 +230,7 @@ def run_generalisation(experiment: Generalisation, out_root: str | Path = "resul
                     f"success {row['success_rate']:.0%}")
     rows = summarise(experiment, read_rows(out / "runs.csv"))
     write_outputs(experiment, rows, out)
-    return {"ran": ran, "elapsed_s": time.perf_counter() - started, "out": out}
+    return {"ran": ran, "trained": trained, "pending": pending, "elapsed_s": time.perf_counter() - started, "out": out}
 
 
 def summarise(experiment: Generalisation, runs: list[dict[str, str]]) -> list[dict[str, Any]]:

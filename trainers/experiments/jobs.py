@@ -40,7 +40,7 @@ HASHED_UNDER_SCHEMA_1_NAME = {"placement_seed": "layout_seed"}
 #: trains as schema 1 did: a new option must not orphan the stored jobs that do not use it.
 ADDED_SINCE_SCHEMA_1 = {"initial_power": "mid", "squash_model_scales": False,
                         "model_scale_log_std_init": None, "curriculum_data_fraction": 1.0,
-                        "network": "mlp", "num_users_mix": []}
+                        "network": "mlp", "num_users_mix": [], "move_head": "auto"}
 #: TrainConfig options that act only while the data curriculum is on, left out of the hash when
 #: it is off (``curriculum_data_fraction`` 1): they cannot change the result then.
 CURRICULUM_OPTIONS = ("curriculum_budget_fraction",)

@@ -34,6 +34,7 @@ def check_supported(train: TrainConfig, module: str = "rllib") -> None:
                    "squash_actions": train.squash_actions, "squash_model_scales": train.squash_model_scales,
                    "model_scale_log_std_init": train.model_scale_log_std_init is not None,
                    "channel_head": train.channel_head != "mlp",
+                   "move_head": train.move_head not in ("auto", "mlp"),
                    "initial_power": train.initial_power != "mid",
                    "network": train.network != "mlp", "num_users_mix": bool(train.num_users_mix)}
     if module == "native":
@@ -47,7 +48,7 @@ def check_supported(train: TrainConfig, module: str = "rllib") -> None:
                           "native trainer or clip_vloss false, target_kl null, norm_adv true, utility_advantage "
                           "false, potential_shaping 0, normalize_obs false, squash_actions false, "
                           "squash_model_scales false, model_scale_log_std_init null, channel_head mlp, "
-                          "initial_power mid, network mlp, num_users_mix []")
+                          "initial_power mid, network mlp, num_users_mix [], move_head auto or mlp (RLlib's own MLP)")
 
 
 def copy_curriculum(train: TrainConfig, total_env_steps: int | None, copies: int) -> dict | None:
