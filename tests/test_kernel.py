@@ -124,12 +124,14 @@ def test_fading_blocks_are_the_references_draw(k_factor):
         drawn = [np.random.default_rng([seed, copy]) for copy in range(4)]
         expected = [np.random.default_rng([seed, copy]) for copy in range(4)]
         rngs = fading_draws.generator_list(drawn)
-        fading = np.full((4, *shape), -1.0)
+        fading, fading_db = np.full((4, *shape), -1.0), np.full((4, *shape), -1.0)
         for _ in range(6):
-            fading_draws.draw_power_gain_blocks(rngs, drawn_copies, 0, 3, los, scatter, fading)
+            fading_draws.draw_power_gain_blocks(rngs, drawn_copies, 0, 3, los, scatter, fading, fading_db, True)
             for copy in drawn_copies:
                 np.testing.assert_array_equal(fading[copy], physics.rician_power_gain(expected[copy], shape, k_factor))
-        assert np.all(fading[1] == -1.0)
+                if fading_draws.compiled_decibels_match_numpy():
+                    np.testing.assert_array_equal(fading_db[copy], 10.0 * np.log10(fading[copy]))
+        assert np.all(fading[1] == -1.0) and np.all(fading_db[1] == -1.0)
         assert [rng.bit_generator.state for rng in drawn] == [rng.bit_generator.state for rng in expected]
 
 
@@ -147,6 +149,18 @@ def test_the_draw_check_holds_here_and_can_fail(monkeypatch):
     assert not fading_draws.draws_match_reference(fading_draws.DRAW_PROBES[:1])
     monkeypatch.setattr(physics, "rician_power_gain", reference)
     assert fading_draws.draws_match_reference(fading_draws.DRAW_PROBES[:1])
+
+
+def test_the_decibels_check_fails_where_numpys_log10_differs(monkeypatch):
+    """The dB check compares the compiled log10 with np.log10 bit for bit: one last bit off in
+    numpy's (as numpy's SIMD log10 gives on some processors) makes it fail."""
+    from uav_marl import fading_draws
+
+    values = np.array([0.0, 1e-300, 0.3, 1.0, 7.5, np.inf])
+    assert fading_draws.decibels_match_reference(values) == fading_draws.compiled_decibels_match_numpy()
+    numpy_log10 = np.log10
+    monkeypatch.setattr(np, "log10", lambda x: numpy_log10(x) * (1.0 + 2.0 ** -52))
+    assert not fading_draws.decibels_match_reference(values)
 
 
 @pytest.mark.parametrize("duplicate", ["deepcopy", "pickle"])
@@ -287,11 +301,12 @@ def parallel_env_run(cfg: EnvConfig, steps: int) -> list:
     return run
 
 
-def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch):
+@pytest.mark.parametrize("check", ["compiled_draws_match_numpy", "compiled_decibels_match_numpy"])
+def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch, check):
     """With the draw check failing (fading_draws.compiled_draws_match_numpy False), the kernel engine draws
-    the fading with numpy in Python: the same observations, rewards, infos, fading blocks and
-    generator states as the compiled draws, over refills (16 slots a block) and autoresets, for the
-    batched simulator and the ParallelEnv."""
+    the fading with numpy in Python; with the dB check failing, it takes the dB with np.log10. Either
+    way: the same observations, rewards, infos, fading blocks and generator states as the compiled
+    draws, over refills (16 slots a block) and autoresets, for the batched simulator and the ParallelEnv."""
     from uav_marl import fading_draws
 
     cfg = EnvConfig(num_users=64, num_channels=16, max_time_s=3.0)
@@ -300,9 +315,10 @@ def test_where_numbas_normals_differ_the_simulator_draws_with_numpy(monkeypatch)
     slots = [random_actions(compiled, rng) for _ in range(40)]
     expected_reset, expected = compiled.reset(seed=9), [compiled.step(actions) for actions in slots]
     expected_single = parallel_env_run(cfg, 40)
-    monkeypatch.setattr(fading_draws, "compiled_draws_match_numpy", lambda: False)
+    monkeypatch.setattr(fading_draws, check, lambda: False)
     in_python = UAVSemComVector(3, "hybrid", cfg)
-    assert not in_python._compiled_draws
+    assert not in_python._compiled_decibels
+    assert in_python._compiled_draws == (check == "compiled_decibels_match_numpy")
     reset = in_python.reset(seed=9)
     for agent, value in expected_reset[0].items():
         np.testing.assert_array_equal(reset[0][agent], value)

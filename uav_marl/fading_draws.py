@@ -5,12 +5,16 @@ The draws call numba's ``Generator.standard_normal`` (numpy's ziggurat on the sa
 in the order in which ``physics.rician_power_gain`` takes the normals, so they give its numbers and
 leave the generators in its states. That numba's normals are numpy's is checked once per process
 (:func:`compiled_draws_match_numpy`); where they are not, ``UAVSemComVector`` draws with numpy
-instead, the same numbers.
+instead, the same numbers. The draws also take each block's dB, 10 log10 |g|^2 (what the kernel's
+observations read), where numba's log10 gives numpy's numbers (checked once per process as well,
+:func:`compiled_decibels_match_numpy`: numpy's log10 is its own SIMD code on some processors);
+elsewhere the simulator takes it with ``np.log10``.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import numba
 import numba.typed
@@ -32,39 +36,52 @@ def _fill_power_gain(rng, los_amplitude, scatter_scale, values):
         values[j] = values[j] + y * y
 
 
+@compiled_inline
+def _fill_decibels(values, decibels):
+    """decibels = 10 log10(values), flat arrays of one size (-inf where a value is 0)."""
+    for j in range(values.size):
+        decibels[j] = 10.0 * math.log10(values[j])
+
+
 @compiled
-def draw_power_gain_block(rng, los_amplitude, scatter_scale, block):
+def draw_power_gain_block(rng, los_amplitude, scatter_scale, block, block_db, with_decibels):
     """Fill ``block`` (a C-contiguous float64 array of any shape) with |g|^2 drawn from the numpy
     Generator ``rng``: the numbers, and the generator state after, of
-    ``physics.rician_power_gain(rng, block.shape, K)`` wherever ``compiled_draws_match_numpy()``.
+    ``physics.rician_power_gain(rng, block.shape, K)`` wherever ``compiled_draws_match_numpy()``;
+    and ``block_db`` (the same shape) with 10 log10 of them when ``with_decibels``.
 
     los_amplitude, scatter_scale: ``physics.rician_amplitudes(K)``.
     """
     _fill_power_gain(rng, los_amplitude, scatter_scale, block.reshape(-1))
+    if with_decibels:
+        _fill_decibels(block.reshape(-1), block_db.reshape(-1))
 
 
 @compiled
-def draw_power_gain_blocks(rngs, copies, first, end, los_amplitude, scatter_scale, fading):
-    """draw_power_gain_block for copies ``copies[first:end]``: ``fading[c]`` from ``rngs[c]`` (a
-    ``generator_list``), in one call (passing a Generator to a compiled function costs more than
-    drawing a block).
+def draw_power_gain_blocks(rngs, copies, first, end, los_amplitude, scatter_scale, fading, fading_db, with_decibels):
+    """draw_power_gain_block for copies ``copies[first:end]``: ``fading[c]`` (and ``fading_db[c]``)
+    from ``rngs[c]`` (a ``generator_list``), in one call (passing a Generator to a compiled function
+    costs more than drawing a block).
 
-    copies: (K,) distinct int copy indices. fading: (B, S, N, M) C-contiguous blocks (rows of
-    ``copies[first:end]`` written).
+    copies: (K,) distinct int copy indices. fading, fading_db: (B, S, N, M) C-contiguous blocks
+    (rows of ``copies[first:end]`` written).
     """
     for j in range(first, end):
         copy = copies[j]
         _fill_power_gain(rngs[copy], los_amplitude, scatter_scale, fading[copy].reshape(-1))
+        if with_decibels:
+            _fill_decibels(fading[copy].reshape(-1), fading_db[copy].reshape(-1))
 
 
 @compiled_parallel
-def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, scatter_scale, fading):
+def draw_power_gain_blocks_threaded(num_ranges, rngs, copies, los_amplitude, scatter_scale, fading, fading_db,
+                                    with_decibels):
     """draw_power_gain_blocks for all of ``copies``, split into ``num_ranges`` ranges drawn side by
     side on numba's threads; each copy from its own generator, so the numbers are those of one thread."""
     count = copies.shape[0]
     for part in numba.prange(num_ranges):
         draw_power_gain_blocks(rngs, copies, part * count // num_ranges, (part + 1) * count // num_ranges,
-                               los_amplitude, scatter_scale, fading)
+                               los_amplitude, scatter_scale, fading, fading_db, with_decibels)
 
 
 def generator_list(rngs: list[np.random.Generator]) -> numba.typed.List:
@@ -93,8 +110,35 @@ def draws_match_reference(probes: tuple[tuple[int, tuple[int, ...], float], ...]
     for seed, shape, k_factor in probes:
         compiled, reference = np.random.default_rng(seed), np.random.default_rng(seed)
         block = np.empty(shape)
-        draw_power_gain_block(compiled, *physics.rician_amplitudes(k_factor), block)
+        draw_power_gain_block(compiled, *physics.rician_amplitudes(k_factor), block, block, False)
         if (not np.array_equal(block, physics.rician_power_gain(reference, shape, k_factor))
                 or compiled.bit_generator.state != reference.bit_generator.state):
             return False
     return True
+
+
+@functools.cache
+def compiled_decibels_match_numpy() -> bool:
+    """Whether the compiled draws' dB (10 log10 in numba, the C library's log10) are numpy's
+    ``10.0 * np.log10`` here, checked once per process on the probe draws' blocks and on zero,
+    subnormal, tiny, huge and infinite gains. numpy runs its own log10 on some processors (SIMD, not
+    always the same last bit); where the check fails the simulator takes the dB with ``np.log10``."""
+    blocks = [physics.rician_power_gain(np.random.default_rng(seed), shape, k_factor)
+              for seed, shape, k_factor in DRAW_PROBES]
+    special = np.array([0.0, 5e-324, 1e-310, 1e-300, 1e-30, 0.1, 1.0, 10.0, 1e30, 1e300, np.inf])
+    return decibels_match_reference(np.concatenate([block.reshape(-1) for block in blocks] + [special]))
+
+
+def decibels_match_reference(values: np.ndarray) -> bool:
+    """Whether the compiled draws' dB of the gains ``values`` (a flat float64 array) equal
+    ``10.0 * np.log10(values)``, bit for bit."""
+    decibels = np.empty_like(values)
+    draw_decibels(values, decibels)
+    with np.errstate(divide="ignore"):
+        return bool(np.array_equal(decibels, 10.0 * np.log10(values)))
+
+
+@compiled
+def draw_decibels(values, decibels):
+    """decibels = 10 log10(values) as the compiled draws take it (flat float64 arrays of one size)."""
+    _fill_decibels(values, decibels)

@@ -140,6 +140,8 @@ class UAVSemComVector(ActionDecoding, ReferenceEngine):
         self._generator_list: Any = None  # fading_draws.generator_list(self._rngs), built by a batched draw
         # The kernel engine draws the fading in numba where numba's normals are numpy's (else with numpy).
         self._compiled_draws = engine == "kernel" and fading_draws.compiled_draws_match_numpy()
+        # ... and takes the dB of the blocks there too where numba's log10 is numpy's (else np.log10).
+        self._compiled_decibels = self._compiled_draws and fading_draws.compiled_decibels_match_numpy()
         self._fading_slots = fading_block_slots(n, self._m)
         self._fading = np.zeros((b, self._fading_slots, n, self._m))
         self._fading_db = np.zeros_like(self._fading)  # 10 log10 of _fading, for the kernel's observations
@@ -269,32 +271,36 @@ class UAVSemComVector(ActionDecoding, ReferenceEngine):
             spent = idx[positions >= slots]
             self._draw_fading_blocks(spent)
             self._fading_pos[spent] = 0
-            self._update_fading_db(spent)
+            if not self._compiled_decibels:
+                self._update_fading_db(spent)
 
     def _draw_fading_blocks(self, spent: np.ndarray) -> None:
         """New fading blocks for copies ``spent``, each from its own generator: the numbers of
-        physics.rician_power_gain, drawn by it or by the compiled draws of uav_marl.fading_draws."""
+        physics.rician_power_gain, drawn by it or by the compiled draws of uav_marl.fading_draws
+        (which write the blocks' dB as well where ``_compiled_decibels``)."""
         amplitudes = self._los_amplitude, self._scatter_scale
         if not self._compiled_draws:
             for i in spent:
                 self._fading[i] = physics.rician_power_gain(self._rngs[i], self._fading[i].shape, self.config.rician_k)
         elif len(spent) == 1:  # the ParallelEnv's refill: no numba list needed
-            fading_draws.draw_power_gain_block(self._rngs[spent[0]], *amplitudes, self._fading[spent[0]])
+            copy = spent[0]
+            fading_draws.draw_power_gain_block(self._rngs[copy], *amplitudes, self._fading[copy], self._fading_db[copy],
+                                               self._compiled_decibels)
         else:
             if self._generator_list is None:
                 self._generator_list = fading_draws.generator_list(self._rngs)
+            blocks = self._fading, self._fading_db, self._compiled_decibels
             if self.num_threads > 1:
                 fading_draws.draw_power_gain_blocks_threaded(self.num_threads, self._generator_list, spent,
-                                                             *amplitudes, self._fading)
+                                                             *amplitudes, *blocks)
             else:
-                fading_draws.draw_power_gain_blocks(self._generator_list, spent, 0, len(spent), *amplitudes,
-                                                    self._fading)
+                fading_draws.draw_power_gain_blocks(self._generator_list, spent, 0, len(spent), *amplitudes, *blocks)
 
     def _update_fading_db(self, idx: np.ndarray) -> None:
-        """10 log10 of the fading blocks of copies ``idx``, for the kernel's observations: numpy's
-        log10, whose numbers the reference's observations use (numba's log10 differs in the last bit
-        for about 1 value in 5). Block by block, in place: gathering all the blocks at once (15 MiB
-        at B = 1024) spills the caches."""
+        """10 log10 of the fading blocks of copies ``idx``, for the kernel's observations, with numpy's
+        log10, whose numbers the reference's observations use (where numba's log10 gives others, and
+        after set_state). Block by block, in place: gathering all the blocks at once (15 MiB at
+        B = 1024) spills the caches."""
         with np.errstate(divide="ignore"):  # |g|^2 = 0 gives -inf dB, clipped to -1 in the observation
             for i in idx:
                 block_db = self._fading_db[i]
