@@ -134,3 +134,22 @@ def test_eta_bias_vanishes_without_noise_and_pushes_to_the_bound_with_it():
     config = EnvConfig(num_users=3, quality_weight=0.8)
     wide = module.noise_optimal_eta_error(config, 0.5, "clip", draws, np.linspace(-2.0, 3.0, 501))
     assert wide == pytest.approx(1.0 - best_model_scale(config), abs=1e-9)
+
+
+def test_attribution_swaps_in_the_planners_channels_and_move():
+    """Greedy flies as the planner does and sends at P_max with eta*: with the planner's channels it
+    is the planner, episode by episode; with the planner's move alone it is still greedy."""
+    from uav_marl.baselines import greedy
+    from uav_marl.config import EnvConfig
+    from uav_marl.evaluation import run_episodes
+    from uav_marl.planning import Planner
+
+    module = _load("attribution")
+    env, planner = EnvConfig(num_users=4, randomize_users=True), Planner()
+    times = {name: run_episodes(policy, env, "hybrid", 3, 2**31)["mission_time_s"] for name, policy in (
+        ("planner", planner), ("greedy", greedy),
+        ("channels", module.with_planner_parts(greedy, planner, channels=True, move=False)),
+        ("move", module.with_planner_parts(greedy, planner, channels=False, move=True)))}
+    np.testing.assert_allclose(times["channels"], times["planner"])
+    np.testing.assert_allclose(times["move"], times["greedy"])
+    assert times["greedy"].mean() > times["planner"].mean()
