@@ -101,12 +101,20 @@ def test_no_import_cycles():
             visit(name, [name])
 
 
-def test_no_function_in_trainers_is_over_80_lines():
+MAX_FUNCTION_LINES = 60
+MAX_FILE_LINES = 500
+
+
+def test_no_function_over_60_lines_and_no_file_over_500_lines():
     import ast
 
-    long = []
-    for path in sorted((ROOT / "trainers").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 80:
-                long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1})")
-    assert not long, f"functions over 80 lines: {long}"
+    too_long = []
+    for path in sorted([*(ROOT / "uav_marl").rglob("*.py"), *(ROOT / "trainers").rglob("*.py")]):
+        text = path.read_text()
+        if text.count("\n") > MAX_FILE_LINES:
+            too_long.append(f"{path.relative_to(ROOT)} ({text.count(chr(10))} lines)")
+        for node in ast.walk(ast.parse(text)):
+            lines = getattr(node, "end_lineno", 0) - getattr(node, "lineno", 0) + 1
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and lines > MAX_FUNCTION_LINES:
+                too_long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({lines} lines)")
+    assert not too_long, f"over {MAX_FUNCTION_LINES} lines a function or {MAX_FILE_LINES} a file: {too_long}"

@@ -81,7 +81,6 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
-    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
     check_supported(train, module)
     register()
@@ -89,15 +88,8 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
         envs_per_env_runner = envs_per_runner(train, num_env_runners)
     agents = list(LAYOUTS[train.layout])
     copies = int(envs_per_env_runner) * max(1, int(num_env_runners))
-    lr: Any = train.learning_rate
-    if train.anneal_lr and total_env_steps:
-        lr = [[0, train.learning_rate], [int(total_env_steps), 0.0]]
     model = DefaultModelConfig(fcnet_hiddens=list(train.hidden_sizes), fcnet_activation=train.activation,
                                vf_share_layers=False)
-    module_specs = {a: RLModuleSpec() for a in agents}
-    if module == "native":
-        module_specs = {a: RLModuleSpec(module_class=native_module_class(),
-                                        model_config=native_module_config(a, train, env_config)) for a in agents}
     config = (
         PPOConfig()
         .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
@@ -109,10 +101,12 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
                      rollout_fragment_length=rollout_fragment_length, num_cpus_per_env_runner=1)
         .learners(num_learners=0)
         .multi_agent(policies=set(agents), policy_mapping_fn=agent_to_module, policies_to_train=agents)
-        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=module_specs), model_config=model)
+        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=module_specs(agents, train, env_config, module)),
+                   model_config=model)
         .training(
             train_batch_size_per_learner=train.batch_size, minibatch_size=train.minibatch_size,
-            num_epochs=train.update_epochs, lr=lr, gamma=train.gamma, lambda_=train.gae_lambda,
+            num_epochs=train.update_epochs, lr=learning_rate_schedule(train, total_env_steps),
+            gamma=train.gamma, lambda_=train.gae_lambda,
             clip_param=train.clip_coef, vf_loss_coeff=train.vf_coef, entropy_coeff=train.ent_coef,
             vf_clip_param=1e9, use_kl_loss=False, kl_coeff=0.0,
             grad_clip=train.max_grad_norm, grad_clip_by="global_norm",
@@ -122,6 +116,24 @@ def build_algo_config(train: TrainConfig, env_config: EnvConfig, *, num_env_runn
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
     return config
+
+
+def learning_rate_schedule(train: TrainConfig, total_env_steps: int | None) -> Any:
+    """RLlib's ``lr``: the constant rate, or with ``anneal_lr`` a linear schedule to 0 at ``total_env_steps``."""
+    if train.anneal_lr and total_env_steps:
+        return [[0, train.learning_rate], [int(total_env_steps), 0.0]]
+    return train.learning_rate
+
+
+def module_specs(agents: list[str], train: TrainConfig, env_config: EnvConfig, module: str) -> dict[str, Any]:
+    """One ``RLModuleSpec`` per agent: RLlib's default module, or for ``module`` 'native' the native
+    trainer's actor and critic (:mod:`trainers.rllib.native_module`)."""
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    if module == "native":
+        return {a: RLModuleSpec(module_class=native_module_class(),
+                                model_config=native_module_config(a, train, env_config)) for a in agents}
+    return {a: RLModuleSpec() for a in agents}
 
 
 def budget_env_steps(train: TrainConfig, env_config: EnvConfig) -> int:
