@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing
 import sys
+import threading
 from typing import Any
 
 import numba
@@ -23,6 +24,18 @@ COMPILING_NOTICE = ("compiling the simulator's kernels (the first run after an i
 
 _kernels: set[Any] = set()  # the Python functions of the package's kernels (what compiled() was given)
 _notice: _CompilingNotice | None = None
+
+
+class _ProcessFlag:
+    """Whether the notice was said, for this process alone: the shape of a multiprocessing Value,
+    which would start multiprocessing's resource tracker, a process, in every command."""
+
+    def __init__(self) -> None:
+        self.value = 0
+        self._lock = threading.Lock()
+
+    def get_lock(self) -> threading.Lock:
+        return self._lock
 
 
 class _CompilingNotice(event.Listener):
@@ -52,13 +65,15 @@ def say_when_compiling(said: Any = None) -> None:
     (a sweep's workers, which would otherwise each say it as they compile side by side)."""
     global _notice
     if _notice is None:
-        _notice = _CompilingNotice(multiprocessing.get_context("spawn").Value("b", 0) if said is None else said)
+        _notice = _CompilingNotice(_ProcessFlag() if said is None else said)
         event.register("numba:compile", _notice)
 
 
 def compiling_notice_flag() -> Any:
     """The flag to pass to :func:`say_when_compiling` in a spawned process (None where this process
-    says nothing)."""
+    says nothing): from now on shared by this process and those it passes it to."""
+    if _notice is not None and isinstance(_notice.said, _ProcessFlag):
+        _notice.said = multiprocessing.get_context("spawn").Value("b", _notice.said.value)
     return None if _notice is None else _notice.said
 
 
