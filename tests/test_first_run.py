@@ -330,3 +330,18 @@ def test_the_compiling_notice_is_one_line_when_a_package_kernel_compiles(tmp_pat
     assert [run.returncode for run in runs] == [0, 0], [run.stderr for run in runs]
     assert runs[0].stderr.splitlines() == ["foreign compiled", COMPILING_NOTICE, "children done"]
     assert runs[1].stderr.splitlines() == ["loaded from the cache", COMPILING_NOTICE]
+
+
+def test_a_reader_that_closes_stdout_early_gets_no_traceback(tmp_path):
+    """``uav-marl baseline ... | head -1``: stdout is a pipe whose reader has gone (closed before the
+    command writes, so that every write fails, not only a late one)."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "trainers.cli", "baseline", "greedy", "--episodes", "2",
+                               "--config", str(CONFIG_DIR / "easy.yaml")],
+                              cwd=ROOT, stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr and "BrokenPipeError" not in proc.stderr, proc.stderr

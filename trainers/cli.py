@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib.util
+import os
 import shlex
 import sys
 import time
@@ -388,6 +389,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except WriteError as err:
         print(f"uav-marl {command}: {err}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        if not console:
+            raise
+        return stop_writing_to_closed_stdout()
+
+
+def stop_writing_to_closed_stdout() -> int:
+    """``uav-marl ... | head``: the reader closed stdout. Point stdout at devnull so that the flush at
+    exit cannot raise again (the recipe of Python's ``signal`` docs) and exit 1, as Python does on EPIPE."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 1
 
 
 if __name__ == "__main__":
