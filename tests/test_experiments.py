@@ -367,3 +367,43 @@ def test_ray_cluster_flags_that_do_not_fit_are_refused(argv, message, tmp_path, 
         cli.main(["users", "--quick", "--out", str(tmp_path), *argv])
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "users").exists()
+
+
+def test_train_at_changes_only_the_paper_budget_learners_at_its_setting(tmp_path: Path) -> None:
+    """A train_at entry (here Fig. 5b's 200 Mb) gives hybrid, ep and triple there their own TrainConfig;
+    every other job (other data sizes, hybrid_long at 200 Mb, the baselines) keeps the hash it has
+    without it, so stored rows stay matched."""
+    import yaml
+
+    packaged = yaml.safe_load((spec.EXPERIMENT_DIR / "datasize.yaml").read_text())
+    overrides = {"curriculum_data_fraction": 0.375, "curriculum_budget_fraction": 0.5}
+    path = tmp_path / "datasize.yaml"
+
+    def jobs_with(train_at: dict) -> list[jobs.Job]:
+        path.write_text(yaml.safe_dump({**packaged, "train_at": train_at, "seeds": 1}))
+        return jobs.make_jobs(spec.load_experiment(path))
+
+    plain = {(j.method, j.x, j.seed): j.config_hash for j in jobs_with({})}
+    changed = set()
+    for job in jobs_with({200: overrides}):
+        if job.config_hash != plain[(job.method, job.x, job.seed)]:
+            changed.add((job.method, job.x))
+            assert {key: job.train[key] for key in overrides} == overrides
+    assert "hybrid_long" in packaged["methods"]
+    assert changed == {(method, 200.0) for method in spec.PAPER_BUDGET_METHODS if method in packaged["methods"]}
+
+
+def test_train_at_is_validated_and_skips_settings_not_swept(tmp_path: Path) -> None:
+    import yaml
+
+    packaged = yaml.safe_load((spec.EXPERIMENT_DIR / "datasize.yaml").read_text())
+    path = tmp_path / "datasize.yaml"
+    for train_at, message in (({200: {"bogus": 1}}, "train_at: 200: .*bogus"),
+                              ({200: {"curriculum_data_fraction": 2.0}}, "train_at: 200: .*curriculum_data_fraction"),
+                              ({200: {"seed": 3}}, "train_at: 200: .*seed"),
+                              ({200: 0.5}, "train_at: 200: expected a mapping"),
+                              ({"big": {}}, "train_at: 'big' is not a sweep value")):
+        path.write_text(yaml.safe_dump({**packaged, "train_at": train_at}))
+        with pytest.raises(ConfigError, match=message):
+            spec.load_experiment(path)
+    assert spec.load_experiment("datasize", quick=True).train_at == {}  # the quick profile sweeps 25 and 150 Mb

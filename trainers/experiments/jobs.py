@@ -117,7 +117,7 @@ def make_jobs(experiment: Experiment) -> list[Job]:
         for x in experiment.method_settings(method):
             env = as_dict(experiment.env_at(x))
             for seed in seeds:
-                train = resolved_train_config(experiment.train_values(method), layout_of(method), seed,
+                train = resolved_train_config(experiment.train_values(method, x), layout_of(method), seed,
                                               episodes) if method in RL_METHODS else {}
                 jobs.append(Job(spec_.name, method, x, seed, env, episodes, spec_.eval_episodes, train))
 

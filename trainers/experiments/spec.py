@@ -92,11 +92,14 @@ class ExperimentSpec:
 
 @dataclass(frozen=True)
 class Experiment:
-    """A loaded experiment: its spec, the base EnvConfig and the TrainConfig overrides."""
+    """A loaded experiment: its spec, the base EnvConfig and the TrainConfig overrides (``train`` for
+    every learner; ``train_at`` for the paper-budget learners at single settings, see
+    :meth:`train_values`)."""
 
     spec: ExperimentSpec
     env: EnvConfig
     train: dict[str, Any]
+    train_at: dict[float, dict[str, Any]] = dataclasses.field(default_factory=dict)
 
     def env_at(self, x: float | None) -> EnvConfig:
         """The EnvConfig of one setting (the base env with the swept field set)."""
@@ -109,8 +112,10 @@ class Experiment:
             value = int(round(value))
         return self.env.replace(**{self.spec.sweep_field: value})
 
-    def train_values(self, method: str) -> dict[str, Any]:
-        """TrainConfig values of one learner: its train_config file, then the spec's train overrides."""
+    def train_values(self, method: str, x: float | None = None) -> dict[str, Any]:
+        """TrainConfig values of one learner at setting ``x``: its train_config file, then the spec's
+        ``train`` overrides, then, for a learner of the paper's budget (``train_episodes``, not a
+        ``*_long`` one), the spec's ``train_at`` overrides of that setting, if any."""
         values: dict[str, Any] = {}
         if self.spec.train_config:
             path = CONFIG_DIR / self.spec.train_config.format(method=layout_of(method))
@@ -121,6 +126,8 @@ class Experiment:
                 values.pop("layout", None)
                 values.pop("seed", None)
         values.update(self.train)
+        if method in PAPER_BUDGET_METHODS and x is not None:
+            values.update(self.train_at.get(float(x), {}))
         return values
 
     def settings(self) -> list[float | None]:
@@ -142,7 +149,8 @@ class Experiment:
 
 
 def _merge(base: dict, profile: dict) -> dict:
-    """``base`` with ``profile``'s keys replacing it; nested env/train mappings merge key by key."""
+    """``base`` with ``profile``'s keys replacing it; nested env/train mappings merge key by key
+    (a ``train_at`` in the profile replaces the base's whole)."""
     out = dict(base)
     for key, value in profile.items():
         if key in ("env", "train") and isinstance(value, dict):
@@ -173,6 +181,7 @@ def load_experiment(name_or_path: str | Path, *, quick: bool = False, **override
     data = _merge(data, {k: v for k, v in overrides.items() if v is not None})
     env_values = data.pop("env", None) or {}
     train_values = data.pop("train", None) or {}
+    train_at = _train_at(path, data.pop("train_at", None) or {})
     for key, value in (("env", env_values), ("train", train_values)):
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: '{key}' must be a mapping")
@@ -185,13 +194,37 @@ def load_experiment(name_or_path: str | Path, *, quick: bool = False, **override
         env = from_mapping(EnvConfig, {**base, **env_values})
     except ConfigError as err:
         raise ConfigError(f"{path}: env: {err}") from None
-    experiment = Experiment(experiment_spec, env, dict(train_values))
+    if train_at and experiment_spec.kind == "training":
+        raise ConfigError(f"{path}: train_at: a 'training' experiment has one setting; use train")
+    # Settings not in sweep_values are skipped (as long_values'), so an override of sweep_values keeps the spec valid.
+    train_at = {x: values for x, values in train_at.items() if x in experiment_spec.sweep_values}
+    experiment = Experiment(experiment_spec, env, dict(train_values), train_at)
     for x in experiment.settings():
         experiment.env_at(x)  # every setting must be a valid EnvConfig
     for method in experiment_spec.methods:
         if method in RL_METHODS:
-            _check_train_values(experiment.train, experiment.train_values(method))
+            _check_train_values(experiment.train, experiment.train_values(method), "train")
+            for x in experiment.method_settings(method) if method in PAPER_BUDGET_METHODS else ():
+                if x in train_at:
+                    try:
+                        _check_train_values(train_at[x], experiment.train_values(method, x), f"train_at: {x:g}")
+                    except ConfigError as err:
+                        raise ConfigError(f"{path}: {err}") from None
     return experiment
+
+
+def _train_at(path: Path, train_at: Any) -> dict[float, dict[str, Any]]:
+    """The spec's ``train_at`` mapping (sweep value, in display units -> TrainConfig values) with float keys."""
+    if not isinstance(train_at, dict):
+        raise ConfigError(f"{path}: 'train_at' must be a mapping of sweep values to TrainConfig values")
+    out: dict[float, dict[str, Any]] = {}
+    for x, values in train_at.items():
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ConfigError(f"{path}: train_at: {x!r} is not a sweep value (a number in display units)")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{path}: train_at: {x:g}: expected a mapping of TrainConfig values, got {values!r}")
+        out[float(x)] = dict(values)
+    return out
 
 
 def train_config_class() -> type:
@@ -203,17 +236,18 @@ def train_config_class() -> type:
     return TrainConfig
 
 
-def _check_train_values(train: dict[str, Any], values: dict[str, Any]) -> None:
-    """Reject unknown or invalid TrainConfig values at load time, when the trainer exists."""
+def _check_train_values(train: dict[str, Any], values: dict[str, Any], where: str) -> None:
+    """Reject unknown or invalid TrainConfig values at load time, when the trainer exists: ``train`` the
+    overrides given under ``where`` (a spec key), ``values`` the TrainConfig values they end in."""
     try:
         cls = train_config_class()
     except ConfigError:
         return  # reported when a learner job runs
     reserved = {"layout", "seed", "episodes"} & set(train)
     if reserved:
-        raise ConfigError(f"train: {', '.join(sorted(reserved))} are set per job (methods, seeds, "
-                          "train_episodes), not in the train mapping")
+        raise ConfigError(f"{where}: {', '.join(sorted(reserved))} are set per job (methods, seeds, "
+                          f"train_episodes), not in the {where} mapping")
     try:
         from_mapping(cls, {**values, "episodes": 1, "steps": None})
     except ConfigError as err:
-        raise ConfigError(f"train: {err}") from None
+        raise ConfigError(f"{where}: {err}") from None
