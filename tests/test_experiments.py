@@ -89,6 +89,9 @@ def test_sibling_experiment_runs_are_reused(tmp_path: Path) -> None:
     datasize = spec.load_experiment("datasize", quick=True, methods=["hybrid", "greedy"], sweep_values=[100], seeds=1)
     assert {j.config_hash for j in jobs.make_jobs(users)} == {j.config_hash for j in jobs.make_jobs(datasize)}
     runner.run_experiment(users, tmp_path, progress=False)
+    # A folder of another form beside the figures' (the generalisation experiment's) is not a sibling.
+    (tmp_path / "generalisation").mkdir()
+    (tmp_path / "generalisation" / "runs.csv").write_text("learner,seed,num_users,config_hash\nhybrid,0,8,x\n")
     report = runner.run_experiment(datasize, tmp_path, progress=False)
     assert report["reused"] == 2 and report["ran"] == 0
     copied = rows(tmp_path / "datasize" / "runs.csv")

@@ -14,7 +14,7 @@ from typing import Any
 from trainers.experiments.jobs import Job, make_jobs, run_job
 from trainers.experiments.plots import plot_experiment
 from trainers.experiments.ray_pool import run_on_ray
-from trainers.experiments.spec import REFERENCE_METHODS, RL_METHODS, Experiment
+from trainers.experiments.spec import EXPERIMENTS, REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import HISTORIES, append_run, fmt_x, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
 from trainers.rundir import die_with_parent, hold_directory
@@ -122,7 +122,9 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
     copied: set[str] = set()
     if not wanted:
         return copied
-    for sibling in sorted(p for p in out_dir.parent.glob("*/runs.csv") if p.parent != out_dir):
+    # The figure experiments' folders only: others under the root (generalisation/) keep rows of another form.
+    siblings = (out_dir.parent / name / "runs.csv" for name in EXPERIMENTS if name != out_dir.name)
+    for sibling in sorted(path for path in siblings if path.exists()):
         for row in read_runs(sibling):
             job = wanted.get(row["config_hash"])
             if job is None or row["config_hash"] in copied:
