@@ -21,6 +21,14 @@ env:
 train:
   num_envs: 32
   rollout_steps: 64
+# On top of train for hybrid, ep and triple (the paper's budget; not hybrid_long) at one data size. At
+# 200 Mb the default curriculum would start at 100 Mb, where even hover fails at N = 8, so no early
+# mission finishes; 0.375 starts it at 75 Mb (the 150 Mb point's start, where hover finishes), and a
+# ramp over half the budget lets the learners keep up with U (docs/training.md, "More data").
+train_at:
+  200:
+    curriculum_data_fraction: 0.375
+    curriculum_budget_fraction: 0.5
 # --quick: tiny budgets for the test suite (seconds), not results.
 quick:
   env:  # a strong channel and a short T_max: episodes of a few slots
