@@ -21,7 +21,7 @@ import numba
 import numpy as np
 from llvmlite import ir
 from numba.core import types
-from numba.extending import intrinsic
+from numba.extending import intrinsic, register_jitable
 
 from uav_marl import physics
 from uav_marl.config import EnvConfig
@@ -41,11 +41,12 @@ PARAMS_DTYPE = np.dtype(
     + [(name, np.bool_) for name in ("per_bit_utility", "observes_positions", "observes_time")])
 
 # What one step returns: per-user (B, N) arrays, then the new UAV position (B, 2), the (B,) episode
-# flags and rewards, the next slot's CNR (B, N, M) and the float32 observations (B, obs).
+# flags (done: terminated or truncated) and rewards, the next slot's CNR (B, N, M), the float32
+# observations (B, obs) and how many copies are done (an int).
 StepOutputs = namedtuple("StepOutputs", [
     "channel", "power_w", "eta", "rate_bps", "delivered_bits", "remaining_bits", "quality", "energy_j",
-    "user_utility", "utility_weight", "uav_xy_m", "out_of_area", "terminated", "truncated", "channel_reward",
-    "continuous_reward", "cnr", "obs_channel", "obs_continuous"])
+    "user_utility", "utility_weight", "uav_xy_m", "out_of_area", "terminated", "truncated", "done",
+    "channel_reward", "continuous_reward", "cnr", "obs_channel", "obs_continuous", "num_done"])
 INV_LN2 = 1.0 / math.log(2.0)
 INV_LN10 = 1.0 / math.log(10.0)
 # How many copies ahead observe_copies asks the memory for a copy's next fading slot: consecutive
@@ -254,18 +255,28 @@ def actions_valid(channel_action, continuous_action, power_action, num_channels)
 
 
 @compiled
-def _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size):
-    """The StepOutputs that step_copies returns, allocated (channel zeroed: unscheduled unless set)."""
-    shape = (num_copies, num_users)
-    return StepOutputs(
-        channel=np.zeros(shape, np.int64), power_w=np.empty(shape), eta=np.empty(shape), rate_bps=np.empty(shape),
-        delivered_bits=np.empty(shape), remaining_bits=np.empty(shape), quality=np.empty(shape),
-        energy_j=np.empty(shape), user_utility=np.empty(shape), utility_weight=np.empty(shape),
-        uav_xy_m=np.empty((num_copies, 2)), out_of_area=np.zeros(num_copies, np.bool_),
-        terminated=np.zeros(num_copies, np.bool_), truncated=np.zeros(num_copies, np.bool_),
-        channel_reward=np.empty(num_copies), continuous_reward=np.empty(num_copies), cnr=np.empty_like(cnr),
-        obs_channel=np.empty((num_copies, obs_channel_size), np.float32),
-        obs_continuous=np.empty((num_copies, obs_continuous_size), np.float32))
+def _step_buffers(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size):
+    """The arrays of one step's outputs, allocated (see step_outputs; channel zeroed: unscheduled
+    unless set). The per-user outputs share one array, the rewards one and the flags one: numba
+    hands each array it returns to Python at a cost that exceeds a small step's work."""
+    return (np.empty((9, num_copies, num_users)), np.empty((2, num_copies)), np.zeros((4, num_copies), np.bool_),
+            np.zeros((num_copies, num_users), np.int64), np.empty((num_copies, 2)), np.empty_like(cnr),
+            np.empty((num_copies, obs_channel_size), np.float32),
+            np.empty((num_copies, obs_continuous_size), np.float32))
+
+
+@register_jitable
+def step_outputs(buffers, num_done):
+    """The StepOutputs of a step's buffers (_step_buffers), as views: in the kernels, and in Python
+    from what step_copies returns."""
+    per_user, rewards, flags, channel, uav_xy_m, cnr, obs_channel, obs_continuous = buffers
+    power_w, eta, rate_bps, delivered_bits, remaining_bits, quality, energy_j, user_utility, utility_weight = per_user
+    out_of_area, terminated, truncated, done = flags
+    channel_reward, continuous_reward = rewards
+    # Positional, each local named as its field (keywords cost more in Python than the views).
+    return StepOutputs(channel, power_w, eta, rate_bps, delivered_bits, remaining_bits, quality, energy_j, user_utility,
+                       utility_weight, uav_xy_m, out_of_area, terminated, truncated, done, channel_reward,
+                       continuous_reward, cnr, obs_channel, obs_continuous, num_done)
 
 
 @compiled
@@ -356,6 +367,7 @@ def _deliver_and_reward(first, end, continuous_action, uav_xy_m, remaining_bits,
         step_count[b] += 1
         outputs.terminated[b] = all_delivered
         outputs.truncated[b] = not all_delivered and step_count[b] >= max_steps
+        outputs.done[b] = all_delivered or outputs.truncated[b]
         # eqs. (16), (19): time cost + utility, r_fail when T_max ends the mission with data left.
         outputs.channel_reward[b] = time_reward + utility + fail_penalty * outputs.truncated[b]
         outputs.continuous_reward[b] = outputs.channel_reward[b] + out_of_area_penalty * leaves
@@ -377,19 +389,20 @@ def step_copies(channel_action, continuous_action, power_action, cnr, uav_xy_m, 
         params: kernel_params(...). obs_*_size: observation lengths.
 
     Returns:
-        A StepOutputs of new arrays. Per user (B, N): the channel used, power W, eta, rate bit/s,
-        delivered bits, remaining bits, quality, energy J, utility lambda Q - (1 - lambda) E and its
-        weight in r_u (delivered / U with per_bit, 1 with per_slot); the new UAV position (B, 2) m;
-        (B,) out_of_area, terminated, truncated; (B,) rewards of the channel and of the continuous
-        agent; the next slot's CNR (B, N, M); float32 observations of the channel and of the
-        continuous agent.
+        (buffers, number of copies done), of which ``step_outputs`` makes the StepOutputs. Per user
+        (B, N): the channel used, power W, eta, rate bit/s, delivered bits, remaining bits, quality,
+        energy J, utility lambda Q - (1 - lambda) E and its weight in r_u (delivered / U with per_bit,
+        1 with per_slot); the new UAV position (B, 2) m; (B,) out_of_area, terminated, truncated,
+        done; (B,) rewards of the channel and of the continuous agent; the next slot's CNR (B, N, M);
+        float32 observations of the channel and of the continuous agent. New arrays every step.
     """
     num_copies, num_users = channel_action.shape
-    outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
+    buffers = _step_buffers(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
+    outputs = step_outputs(buffers, 0)
     _step_copy_range(0, num_copies, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
                      remaining_bits, step_count, fading, fading_db, fading_pos, params, outputs,
                      np.empty(channel_action.shape), np.empty(channel_action.shape))
-    return outputs
+    return buffers, np.count_nonzero(outputs.done)
 
 
 @compiled_parallel
@@ -400,23 +413,22 @@ def step_copies_threaded(num_ranges, channel_action, continuous_action, power_ac
     threads (at most ``num_ranges`` threads work). The same numbers as step_copies: each copy is
     computed alone."""
     num_copies, num_users = channel_action.shape
-    outputs = _step_outputs(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
-    output_arrays = outputs[:]
+    buffers = _step_buffers(num_copies, num_users, cnr, obs_channel_size, obs_continuous_size)
     received, sinr = np.empty(channel_action.shape), np.empty(channel_action.shape)  # shared: rows per range
     for part in numba.prange(num_ranges):
-        _step_copy_range_of_arrays(part * num_copies // num_ranges, (part + 1) * num_copies // num_ranges,
-                                   channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
-                                   remaining_bits, step_count, fading, fading_db, fading_pos, params, output_arrays,
-                                   received, sinr)
-    return outputs
+        _step_copy_range_of_buffers(part * num_copies // num_ranges, (part + 1) * num_copies // num_ranges,
+                                    channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
+                                    remaining_bits, step_count, fading, fading_db, fading_pos, params, buffers,
+                                    received, sinr)
+    return buffers, np.count_nonzero(step_outputs(buffers, 0).done)
 
 
 @compiled
-def _step_copy_range_of_arrays(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
-                               remaining_bits, step_count, fading, fading_db, fading_pos, params, output_arrays,
-                               received, sinr):
-    """_step_copy_range with the outputs as the plain tuple of a StepOutputs' arrays: numba's
-    threaded loops do not take a namedtuple (the code it generates for them does not see its class)."""
+def _step_copy_range_of_buffers(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m,
+                                users_xy_m, remaining_bits, step_count, fading, fading_db, fading_pos, params, buffers,
+                                received, sinr):
+    """_step_copy_range into the step's buffers: numba's threaded loops do not take a namedtuple
+    (the code it generates for them does not see its class), so the StepOutputs are made here."""
     _step_copy_range(first, end, channel_action, continuous_action, power_action, cnr, uav_xy_m, users_xy_m,
-                     remaining_bits, step_count, fading, fading_db, fading_pos, params, StepOutputs(*output_arrays),
+                     remaining_bits, step_count, fading, fading_db, fading_pos, params, step_outputs(buffers, 0),
                      received, sinr)

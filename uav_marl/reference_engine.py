@@ -49,12 +49,13 @@ class ReferenceEngine:
         self._refill_fading(self._all)
         self._draw_cnr(self._all)
         obs_channel, obs_continuous = self._observation_arrays()
+        done = terminated | truncated
         return kernel.StepOutputs(
             channel=channel, power_w=decoded["power_w"], eta=eta, rate_bps=rate, delivered_bits=delivered,
             remaining_bits=remaining, quality=quality, energy_j=energy, user_utility=per_user_utility,
             utility_weight=utility_weight, uav_xy_m=self.uav_xy_m, out_of_area=out_of_area, terminated=terminated,
-            truncated=truncated, channel_reward=channel_reward, continuous_reward=continuous_reward, cnr=self.cnr,
-            obs_channel=obs_channel, obs_continuous=obs_continuous)
+            truncated=truncated, done=done, channel_reward=channel_reward, continuous_reward=continuous_reward,
+            cnr=self.cnr, obs_channel=obs_channel, obs_continuous=obs_continuous, num_done=int(np.count_nonzero(done)))
 
     def _features(self) -> tuple[np.ndarray, ...]:
         cfg = self.config

@@ -328,8 +328,7 @@ class UAVSemComVector(ActionDecoding, ReferenceEngine):
         rewards = {CHANNEL_AGENT: out.channel_reward, CONTINUOUS_AGENT: out.continuous_reward}
         if self.layout_spec.has_power_agent:
             rewards[POWER_AGENT] = out.channel_reward
-        terminated, truncated = out.terminated, out.truncated
-        done = terminated | truncated
+        terminated, truncated, done = out.terminated, out.truncated, out.done
         info: dict[str, Any] = {
             "rate_bps": out.rate_bps, "delivered_bits": out.delivered_bits, "remaining_bits": out.remaining_bits,
             "cnr": slot_cnr, "channel": out.channel, "power_w": out.power_w, "eta": out.eta,
@@ -338,10 +337,10 @@ class UAVSemComVector(ActionDecoding, ReferenceEngine):
             "mission_time_s": self.step_count * self.config.slot_s,
             "success": terminated, "done": done,
         }
-        if self.autoreset and done.any():
+        if self.autoreset and out.num_done:
             info["final_obs"] = observations
             observations = self._start_copies(np.flatnonzero(done), observations)
-        elif done.all():
+        elif out.num_done == self.num_envs:
             self._needs_reset = True
         self.last_info = info
         return observations, rewards, terminated, truncated, info
@@ -370,9 +369,9 @@ class UAVSemComVector(ActionDecoding, ReferenceEngine):
                  self.step_count, self._fading, self._fading_db, self._fading_pos, self._kernel_params,
                  self._obs_channel_size, self._obs_continuous_size)
         if self.num_threads > 1:
-            out = kernel.step_copies_threaded(self.num_threads, *state)
+            out = kernel.step_outputs(*kernel.step_copies_threaded(self.num_threads, *state))
         else:
-            out = kernel.step_copies(*state)
+            out = kernel.step_outputs(*kernel.step_copies(*state))
         self.remaining_bits, self.uav_xy_m, self.cnr = out.remaining_bits, out.uav_xy_m, out.cnr
         return out
 
