@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from trainers.experiments import cli, runner, spec
+from trainers.experiments import cli, runner, spec, store
 from trainers.rundir import lock_holder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +67,64 @@ def test_the_workers_of_a_killed_sweep_die_with_it_and_let_go_of_their_jobs(tmp_
         for pid in [sweep.pid, *workers]:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def _held_runs(out: Path) -> list[Path]:
+    return [lock.parent for lock in (out / "users" / "runs").glob("*/.lock") if lock_holder(lock.parent)]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc lists the processes")
+def test_a_stopped_sweep_stops_its_workers_at_once_and_a_rerun_runs_only_the_missing_jobs(tmp_path, capsys):
+    """SIGTERM of the sweep alone (``kill PID``), then Ctrl-C (SIGINT to its process group), each while
+    two workers train and a third learner job waits in the pool's queue: the sweep ends within
+    WORKER_STOP_GRACE_S and its workers with it, no job starts after the signal (the pool hands a
+    worker whose job raised the next queued job, which the sweep then waits for), no lock is held,
+    the rows there are kept; the rerun runs the missing jobs only."""
+    config = _users_spec(tmp_path, "stopped", methods=["hybrid", "lower_bound"], sweep_values=[4], seeds=3,
+                         train_episodes=24, eval_episodes=2)
+    out = tmp_path / "results"
+    argv = ["users", "--config", str(config), "--jobs", "2", "--out", str(out), "--no-progress"]
+    runner.run_experiment(spec.load_experiment(config, methods=["lower_bound"]), out, progress=False)
+    kept = (out / "users" / "runs.csv").read_bytes()  # lower_bound's row, which the stopped sweeps skip and keep
+    for signum, whole_group in ((signal.SIGTERM, False), (signal.SIGINT, True)):
+        with (tmp_path / f"stderr{signum}.txt").open("w+") as stderr:
+            sweep = subprocess.Popen([sys.executable, "-m", "trainers.experiments.cli", *argv], cwd=ROOT,
+                                     stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
+            processes: list[int] = []
+            try:
+                deadline = time.monotonic() + 60
+                while len(_held_runs(out)) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert len(_held_runs(out)) == 2, "two jobs did not start training within 60 s"
+                started = sorted((out / "users" / "runs").iterdir())
+                processes = _children(sweep.pid)
+                if whole_group:
+                    os.killpg(sweep.pid, signum)
+                else:
+                    sweep.send_signal(signum)
+                signalled = time.monotonic()
+                assert sweep.wait(timeout=30) == 130
+                assert time.monotonic() - signalled < runner.WORKER_STOP_GRACE_S
+                deadline = time.monotonic() + 2
+                while any(map(_alive, processes)) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert not [pid for pid in processes if _alive(pid)], "processes of the stopped sweep live on"
+            finally:
+                for pid in [sweep.pid, *processes]:
+                    if _alive(pid):
+                        os.kill(pid, signal.SIGKILL)
+            stderr.seek(0)
+            assert stderr.read().endswith("interrupted: finished jobs are in runs.csv; run the same command "
+                                          "again to resume\n")
+        assert sorted((out / "users" / "runs").iterdir()) == started  # no job started after the signal
+        assert [lock_holder(path) for path in [out / "users", *started]] == [None] * (1 + len(started))
+        assert (out / "users" / "runs.csv").read_bytes().startswith(kept)
+    done = len(store.read_runs(out / "users" / "runs.csv"))
+    capsys.readouterr()
+    assert cli.main([arg for arg in argv if arg not in ("--jobs", "2")]) == 0  # one job at a time
+    assert capsys.readouterr().out.startswith(f"users: {4 - done} jobs ran, {done} already done, 0 copied from "
+                                              "sibling experiments, 0 failed")
+    assert len(store.read_runs(out / "users" / "runs.csv")) == 4
 
 
 HOLD_FOR_A_MOMENT = """
@@ -142,15 +200,21 @@ def test_no_summary_or_figure_from_a_sweep_whose_learner_jobs_all_failed(tmp_pat
     assert len((out / "runs.csv").read_text().splitlines()) == 2  # the header and greedy's row
 
 
-def _baseline_spec(tmp_path: Path, seeds: int) -> Path:
-    """An experiment file: Fig. 4's quick profile with two baselines only (no training, seconds)."""
+def _users_spec(tmp_path: Path, file_name: str, **fields) -> Path:
+    """An experiment file: Fig. 4 with its quick profile folded in and ``fields`` on top."""
     data = yaml.safe_load((spec.EXPERIMENT_DIR / "users.yaml").read_text())
     quick = data.pop("quick")
-    data.update(name="users", methods=["greedy", "hover"], sweep_values=[4], seeds=seeds, eval_episodes=2,
-                env={**data["env"], **quick["env"]})
-    path = tmp_path / f"baselines{seeds}.yaml"
+    data.update(quick, name="users", env={**data["env"], **quick["env"]}, train={**data["train"], **quick["train"]},
+                **fields)
+    path = tmp_path / f"{file_name}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def _baseline_spec(tmp_path: Path, seeds: int) -> Path:
+    """Two baselines only (no training, seconds)."""
+    return _users_spec(tmp_path, f"baselines{seeds}", methods=["greedy", "hover"], sweep_values=[4], seeds=seeds,
+                       eval_episodes=2)
 
 
 def _fsync_fails_for(name: str):

@@ -3,10 +3,15 @@ sibling experiments, then summary.csv and figure.png."""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import multiprocessing.connection
 import os
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
@@ -17,13 +22,21 @@ from trainers.experiments.ray_pool import run_on_ray
 from trainers.experiments.spec import EXPERIMENTS, REFERENCE_METHODS, RL_METHODS, Experiment
 from trainers.experiments.store import HISTORIES, append_run, fmt_x, read_runs, write_summary
 from trainers.experiments.summary import matching_runs, summarise_experiment
-from trainers.rundir import die_with_parent, hold_directory
+from trainers.rundir import SIGTERM_EXIT_STATUS, die_with_parent, hold_directory
 from uav_marl.jit import compiling_notice_flag, say_when_compiling
+
+#: Seconds an interrupted sweep gives its workers to unwind their jobs after SIGTERM (releasing the
+#: jobs' locks, removing their ``*.tmp`` files) before it kills them.
+WORKER_STOP_GRACE_S = 5.0
 
 
 def _init_worker(parent_pid: int, compiling_said: Any) -> None:
     # A worker that outlived a killed sweep would finish its job holding the job's lock, then wait forever.
     die_with_parent(parent_pid)
+    # Ctrl-C reaches the whole process group: the sweep stops its workers (_stop_workers), so that none
+    # unwinds its job alone and then takes the next queued one.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     if compiling_said is not None:  # the sweep's one line for the kernels its workers compile
         say_when_compiling(compiling_said)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -145,16 +158,32 @@ def reuse_sibling_runs(jobs: list[Job], done: set[str], out_dir: Path) -> set[st
     return copied
 
 
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    # The running job's finally blocks let go of its run directory; _run_job_in_worker then ends the worker.
+    raise SystemExit(SIGTERM_EXIT_STATUS)
+
+
+def _run_job_in_worker(job: Job, out_dir: Path) -> dict[str, Any]:
+    """:func:`run_job` in a pool worker; SIGTERM ends the worker once the job has unwound. The pool
+    would report the SystemExit as the job's error and hand the worker the next queued job."""
+    try:
+        return run_job(job, out_dir)
+    except SystemExit:
+        sys.stderr.flush()
+        os._exit(SIGTERM_EXIT_STATUS)
+
+
 def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any) -> None:
     """Run jobs in ``workers`` spawned processes; rows are written here, by one writer, as jobs end."""
     context = multiprocessing.get_context("spawn")
+    others = set(multiprocessing.active_children())
     # The workers are started by this thread (submit), whose end they die with (see die_with_parent).
     executor = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
                                    initargs=(os.getpid(), compiling_notice_flag()))
     futures: dict[Future, Job] = {}
     try:
         for job in pending:
-            futures[executor.submit(run_job, job, out_dir)] = job
+            futures[executor.submit(_run_job_in_worker, job, out_dir)] = job
         remaining = set(futures)
         while remaining:
             complete, remaining = wait(remaining, return_when=FIRST_COMPLETED)
@@ -164,12 +193,48 @@ def _run_parallel(pending: list[Job], out_dir: Path, workers: int, finished: Any
     except BaseException:
         # Interrupted: drop queued jobs and stop running ones (their trainer checkpoints stay, so
         # they resume next time); finished rows are already on disk.
-        processes = list((getattr(executor, "_processes", None) or {}).values())
-        executor.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.terminate()
+        with _signals_ignored():  # a second SIGTERM or Ctrl-C must not cut the stopping short
+            executor.shutdown(wait=False, cancel_futures=True)
+            _stop_workers([process for process in multiprocessing.active_children() if process not in others])
+            executor.shutdown(wait=True)
         raise
     executor.shutdown(wait=True)
+
+
+def _stop_workers(workers: list[multiprocessing.process.BaseProcess]) -> None:
+    """SIGTERM each worker, SIGKILL those still there after WORKER_STOP_GRACE_S (busy in native code,
+    or stopped), and wait for them to be gone."""
+    for worker in workers:
+        worker.terminate()
+    if _wait_for_exit(workers, WORKER_STOP_GRACE_S):
+        return
+    for worker in workers:
+        worker.kill()
+    _wait_for_exit(workers, WORKER_STOP_GRACE_S)
+
+
+def _wait_for_exit(workers: list[multiprocessing.process.BaseProcess], timeout_s: float) -> bool:
+    """Wait up to ``timeout_s`` for every worker to end; whether they all did."""
+    deadline = time.monotonic() + timeout_s
+    running = [worker.sentinel for worker in workers]
+    while running and time.monotonic() < deadline:
+        ended = multiprocessing.connection.wait(running, timeout=max(deadline - time.monotonic(), 0.0))
+        running = [sentinel for sentinel in running if sentinel not in ended]
+    return not running
+
+
+@contextlib.contextmanager
+def _signals_ignored() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored for the block (signal handlers are the main thread's only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def _progress_bar(total: int, initial: int, name: str, enabled: bool) -> Any:
