@@ -76,6 +76,14 @@ def pair_features(remaining: torch.Tensor, cnr: torch.Tensor) -> torch.Tensor:
                         torch.cat([torch.ones_like(zeros), torch.zeros_like(cnr)], -1)], dim=-1)
 
 
+def observed_positions(obs: torch.Tensor, num_users: int, num_channels: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(UAV (..., 2), users (..., N, 2)): the positions in a continuous or power agent's observation
+    that observes the users' (uav_marl.spaces: remaining data N, CNR N x M, UAV 2, users 2 N, ...)."""
+    uav = num_users + num_users * num_channels
+    users = obs[..., uav + 2:uav + 2 + 2 * num_users].reshape(*obs.shape[:-1], num_users, 2)
+    return obs[..., uav:uav + 2], users
+
+
 class TargetMove(nn.Module):
     """The step toward a target point that ``move_head: attention`` / ``data_attention`` adds to the
     UAV-move mean: target = sum_n w_n x_n over the observed user positions, w = softmax(s + prior),
@@ -207,9 +215,8 @@ class Actor(nn.Module):
         """TargetMove's step, reading the continuous observation's remaining data, UAV position and
         user positions (uav_marl.vector's layout)."""
         n, m = self.move_users
-        uav = n + n * m
-        users = obs[..., uav + 2:uav + 2 + 2 * n].reshape(*obs.shape[:-1], n, 2)
-        return self.target_move(features, obs[..., :n], users, obs[..., uav:uav + 2])
+        uav, users = observed_positions(obs, n, m)
+        return self.target_move(features, obs[..., :n], users, uav)
 
     def pair_features(self, obs: torch.Tensor) -> torch.Tensor:
         """(..., N, M + 1, PAIR_FEATURES) :func:`pair_features` of the observation's remaining data and

@@ -37,7 +37,16 @@ from torch.nn import functional as F
 
 from trainers.config import LOG_STD_BOUNDS, TrainConfig, resolved_move_head
 from trainers.distributions import CategoricalDist, DiagGaussianDist
-from trainers.networks import PAIR_FEATURES, TargetMove, initial_log_std, layer_init, mlp, move_gain, pair_features
+from trainers.networks import (
+    PAIR_FEATURES,
+    TargetMove,
+    initial_log_std,
+    layer_init,
+    mlp,
+    move_gain,
+    observed_positions,
+    pair_features,
+)
 from uav_marl.actions import CHANNEL_AGENT, POWER_AGENT
 from uav_marl.config import ConfigError, EnvConfig
 from uav_marl.layout import PowerSource, layout_named
@@ -88,9 +97,7 @@ class ObservationLayout:
 
     def users_xy(self, obs: torch.Tensor) -> torch.Tensor:
         """(..., N, 2) the users' observed positions (``positions`` layouts only)."""
-        n, m = self.num_users(obs.shape[-1]), self.num_channels
-        start = n + n * m + 2
-        return obs[..., start:start + 2 * n].reshape(*obs.shape[:-1], n, 2)
+        return observed_positions(obs, self.num_users(obs.shape[-1]), self.num_channels)[1]
 
     def split(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(tokens (..., N, token_dim), global entries (..., global_dim), remaining (..., N), CNR (..., N, M))."""
